@@ -1,0 +1,19 @@
+"""Oriented 3D boxes: the convention, rotated IoU and NMS.
+
+See `nerfrpn_jax.boxes.convention` for the box format (x, y, z, w, l, h, theta).
+"""
+
+from nerfrpn_jax.boxes.convention import (
+    AABB_DIM,
+    BOX_DIM,
+    GridFrame,
+    aabb_to_boxes,
+    axis_aligned_hull,
+    bev_hull_extent,
+    box_corners,
+    box_corners_bev,
+    box_volume,
+    canonicalize_boxes,
+    validate_boxes,
+    wrap_angle,
+)
