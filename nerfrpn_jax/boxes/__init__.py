@@ -17,3 +17,12 @@ from nerfrpn_jax.boxes.convention import (
     validate_boxes,
     wrap_angle,
 )
+from nerfrpn_jax.boxes.iou import (
+    aligned_iou_3d,
+    aligned_iou_3d_elementwise,
+    rotated_diou_3d,
+    rotated_giou_3d,
+    rotated_iou_3d,
+    rotated_iou_3d_elementwise,
+    rotated_overlap_3d,
+)
