@@ -25,6 +25,7 @@ _EXPORTS = {
     "Batch": "batching",
     "pad_batch": "batching",
     "augment_scene": "augment",
+    "augment_batch": "augment",
 }
 
 __all__ = sorted(_EXPORTS)

@@ -236,3 +236,21 @@ def augment_scene(
     boxes = _keep_padding(boxes.at[..., THETA].set(wrap_angle(boxes[..., THETA])), boxes, box_mask)
     out_mask = None if mask is None else x[..., channels] > 0.5
     return Augmented(x[..., :channels], boxes, box_mask, out_mask)
+
+
+def augment_batch(key, grid, boxes, box_mask, *, mask=None, **kwargs) -> Augmented:
+    """`augment_scene` on every scene of a batch, each with its own key from ``key``.
+
+    Shapes: grid (B, W, L, H, C), boxes (B, G, 7) voxels, box_mask (B, G), mask (B, W, L, H)
+    or None; keyword arguments as for `augment_scene`. Under vmap every branch is computed
+    and selected, so the batch always pays for the resampling.
+    """
+    grid = jnp.asarray(grid)
+    if grid.ndim != 5:
+        raise ValueError(f"augment_batch: grid must be (B, W, L, H, C), found shape {grid.shape}")
+    keys = jax.random.split(key, grid.shape[0])
+
+    def one(k, g, b, bm, m):
+        return augment_scene(k, g, b, bm, mask=m, **kwargs)
+
+    return jax.vmap(one)(keys, grid, jnp.asarray(boxes), jnp.asarray(box_mask, bool), mask)

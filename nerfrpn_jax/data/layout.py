@@ -520,6 +520,33 @@ def _load_labels(path: Path, n_boxes: int) -> list[str] | None:
 # -------------------------------------------------------------------------- validate
 
 
+# Indoor rooms are mostly free space with some opaque surfaces; outside these bounds the
+# density convention is probably wrong.
+MAX_OPAQUE_FRACTION = 0.5
+
+
+def density_warning(alpha: np.ndarray, mode: str) -> str | None:
+    """A hint that the density mode may be wrong for a scene, or None.
+
+    Warns when no voxel has alpha > 0.5 (e.g. alpha data read as 'ngp_exp' gives alpha <=
+    0.027 everywhere) or when more than `MAX_OPAQUE_FRACTION` of the voxels do.
+    """
+    if alpha.size == 0:
+        return None
+    opaque = float((alpha > 0.5).mean())
+    if opaque == 0.0:
+        return (
+            f"no voxel has alpha > 0.5 (max {float(alpha.max()):.3g}) with density mode {mode!r}: "
+            "the scene looks empty; check the density mode"
+        )
+    if opaque > MAX_OPAQUE_FRACTION:
+        return (
+            f"{opaque:.0%} of the voxels have alpha > 0.5 with density mode {mode!r}: the scene "
+            "looks solid; check the density mode"
+        )
+    return None
+
+
 def validate_dataset(root, split_file, *, density: str | None = None, progress: bool = True) -> dict:
     """Loads and checks every scene of a split; never raises for a bad scene.
 
@@ -532,7 +559,8 @@ def validate_dataset(root, split_file, *, density: str | None = None, progress: 
     Returns:
       a JSON-serialisable summary: ``ok`` (bool), per split the number of scenes listed,
       ``missing`` (split -> names listed but without a features file), ``errors`` (scene ->
-      message), ``unlisted`` (scenes on disk in no split), ``duplicates`` (names in more than
+      message), ``warnings`` (scene -> `density_warning`; they do not make ``ok`` False),
+      ``unlisted`` (scenes on disk in no split), ``duplicates`` (names in more than
       one split), ``n_boxes``, ``boxes_per_scene``, ``resolutions`` ("WxLxH" -> count),
       ``density_modes`` (mode -> count), ``mean_alpha`` and ``occupied_fraction`` (alpha >
       0.5) over loaded scenes.
@@ -554,6 +582,7 @@ def validate_dataset(root, split_file, *, density: str | None = None, progress: 
         "unlisted": sorted(on_disk - set(listed)),
         "duplicates": sorted(n for n, where in listed.items() if len(where) > 1),
         "errors": {},
+        "warnings": {},
         "n_boxes": 0,
         "resolutions": {},
         "density_modes": {},
@@ -567,6 +596,9 @@ def validate_dataset(root, split_file, *, density: str | None = None, progress: 
             summary["errors"][name] = str(e)
             continue
         loaded += 1
+        warning = density_warning(scene.alpha, scene.density_mode)
+        if warning:
+            summary["warnings"][name] = warning
         summary["n_boxes"] += len(scene.boxes)
         key = "x".join(str(v) for v in scene.resolution)
         summary["resolutions"][key] = summary["resolutions"].get(key, 0) + 1

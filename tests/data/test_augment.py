@@ -19,7 +19,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from nerfrpn_jax.boxes import box_corners
+from nerfrpn_jax.data.batching import pad_batch
 from nerfrpn_jax.data.augment import (
+    augment_batch,
     augment_scene,
     flip_x,
     flip_y,
@@ -248,6 +250,30 @@ def test_mask_follows_the_grid():
     out = augment_scene(jax.random.key(0), grid, boxes, box_mask, mask=mask, p_flip=0.0, p_rot90=0.0, p_rotate=1.0,
                         max_angle=0.0, scale_range=(1.0, 1.0))
     np.testing.assert_array_equal(np.asarray(out.mask), mask)
+
+
+def test_augment_batch_matches_per_scene_calls():
+    """pad_batch(square_xy) -> augment_batch equals augment_scene with the split keys."""
+    objects_a = np.array([[6.0, 5.0, 4.0, 6.0, 4.0, 5.0, 0.4]])
+    objects_b = np.array([[9.0, 4.5, 3.0, 5.0, 4.0, 4.0, -0.2], [4.0, 10.0, 4.0, 4.0, 4.0, 4.0, 0.0]])
+    items = []
+    for shape, objects in (((12, 10, 8), objects_a), ((14, 16, 8), objects_b)):
+        grid = np.concatenate([np.zeros((*shape, 3), np.float32), object_grid(shape, objects).max(-1, keepdims=True)], -1)
+        items.append((grid, objects.astype(np.float32)))
+    batch = pad_batch(items, multiple=8, square_xy=True)
+    assert batch.grid.shape == (2, 16, 16, 8, 4)
+    key = jax.random.key(11)
+    out = jax.jit(augment_batch)(key, batch.grid, batch.boxes, batch.box_mask, mask=batch.mask)
+    assert out.grid.shape == batch.grid.shape and out.mask.shape == batch.mask.shape
+    single = jax.jit(augment_scene)
+    for i, k in enumerate(jax.random.split(key, 2)):
+        one = single(k, batch.grid[i], batch.boxes[i], batch.box_mask[i], mask=batch.mask[i])
+        np.testing.assert_allclose(np.asarray(out.grid[i]), np.asarray(one.grid), atol=1e-6)
+        np.testing.assert_allclose(np.asarray(out.boxes[i]), np.asarray(one.boxes), atol=1e-5)
+        np.testing.assert_array_equal(np.asarray(out.mask[i]), np.asarray(one.mask))
+    np.testing.assert_array_equal(np.asarray(out.boxes[0, 1]), 0.0)  # padded row untouched
+    with pytest.raises(ValueError, match=r"\(B, W, L, H, C\)"):
+        augment_batch(key, batch.grid[0], batch.boxes[0], batch.box_mask[0])
 
 
 def test_bad_arguments(scene):

@@ -348,3 +348,20 @@ def test_validate_dataset(tmp_path):
     good = layout.save_split(tmp_path / "good_split.npz", ["a"], ["b"], ["extra"])
     summary = layout.validate_dataset(tmp_path, good, progress=False)
     assert summary["ok"] is True and summary["unlisted"] == ["c"]
+
+
+def test_density_warning_flags_a_wrong_mode(tmp_path):
+    """Alpha data read as ngp_exp loads (any real value is a valid raw density) but looks empty."""
+    rng = np.random.default_rng(6)
+    grid = random_grid(rng)
+    grid[..., 3] = (rng.uniform(0, 1, RES) < 0.1).astype(np.float32)  # 10% opaque voxels
+    (tmp_path / "features").mkdir()
+    np.savez(tmp_path / "features" / "r.npz", rgbsigma=grid, bbox_min=BBOX_MIN, bbox_max=BBOX_MAX)
+    (tmp_path / "obb").mkdir()
+    np.save(tmp_path / "obb" / "r.npy", BOXES)
+    split = layout.save_split(tmp_path / "s_split.npz", ["r"], [], [])
+    right = layout.validate_dataset(tmp_path, split, density="alpha", progress=False)
+    assert right["ok"] and right["warnings"] == {}
+    wrong = layout.validate_dataset(tmp_path, split, density="ngp_exp", progress=False)
+    assert wrong["ok"] and "looks empty" in wrong["warnings"]["r"] and "'ngp_exp'" in wrong["warnings"]["r"]
+    assert layout.density_warning(np.ones((4, 4)), "relu").endswith("check the density mode")
