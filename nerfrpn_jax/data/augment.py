@@ -141,7 +141,8 @@ def rotate_scale(grid, boxes, box_mask, angle, scale):
     out = trilinear_resample(grid, src / scale + mid)
 
     d = boxes[..., :3].astype(dtype) - mid
-    centre = scale * jnp.stack([c * d[..., 0] - s * d[..., 1], s * d[..., 0] + c * d[..., 1], d[..., 2]], -1) + mid
+    rotated = jnp.stack([c * d[..., 0] - s * d[..., 1], s * d[..., 0] + c * d[..., 1], d[..., 2]], -1)
+    centre = scale * rotated + mid
     new = jnp.concatenate(
         [centre, boxes[..., W:THETA] * scale, (boxes[..., THETA] + angle)[..., None]], axis=-1
     ).astype(boxes.dtype)

@@ -108,7 +108,8 @@ def _as_item(item, index: int):
         name = str(item[2]) if len(item) == 3 else ""
         return np.asarray(grid), boxes, name
     raise ValueError(
-        f"pad_batch: item {index} must be a Scene or a (grid, boxes[, name]) tuple, found {type(item).__name__}"
+        f"pad_batch: item {index} must be a Scene or a (grid, boxes[, name]) tuple, "
+        f"found {type(item).__name__}"
     )
 
 
@@ -155,7 +156,9 @@ def pad_batch(
         boxes_list.append(validate_boxes(boxes, name=f"{label}: boxes").astype(np.float32))
         names.append(name)
 
-    shape = padded_shape([g.shape[:3] for g in grids], buckets=buckets, multiple=multiple, square_xy=square_xy)
+    shape = padded_shape(
+        [g.shape[:3] for g in grids], buckets=buckets, multiple=multiple, square_xy=square_xy
+    )
     counts = [len(b) for b in boxes_list]
     if max_boxes is None:
         capacity = max(1, max(counts))

@@ -268,7 +268,8 @@ def load_split(path, *, allow_pickle: bool = False) -> dict[str, list[str]]:
             missing = [k for k in SPLIT_KEYS if k not in data.files]
             if missing:
                 raise DatasetError(
-                    f"{path}: split file lacks key(s) {', '.join(missing)}; found {', '.join(data.files) or 'none'}"
+                    f"{path}: split file lacks key(s) {', '.join(missing)}; "
+                    f"found {', '.join(data.files) or 'none'}"
                 )
             return {s: _names(data[k], path, k) for s, k in zip(SPLITS, SPLIT_KEYS)}
     except DatasetError:
@@ -352,7 +353,8 @@ def load_scene(root, name: str, *, density: str | None = None, delta: float = 0.
     except ValueError as e:
         raise DatasetError(str(e)) from e
 
-    boxes = _check_boxes(_load_npy(obb_path(root, name), required=True), resolution, str(obb_path(root, name)))
+    obb_file = obb_path(root, name)
+    boxes = _check_boxes(_load_npy(obb_file, required=True), resolution, str(obb_file))
     aabb = _load_npy(aabb_path(root, name), required=False)
     if aabb is not None:
         aabb = _check_aabb(aabb, len(boxes), aabb_path(root, name))
@@ -444,7 +446,8 @@ def _check_finite(grid: np.ndarray, where: str) -> None:
     if not finite.all():
         bad = np.argwhere(~finite)[0]
         raise DatasetError(
-            f"{where}: {int((~finite).sum())} non-finite (NaN/inf) values, first at index {tuple(int(i) for i in bad)}"
+            f"{where}: {int((~finite).sum())} non-finite (NaN/inf) values, "
+            f"first at index {tuple(int(i) for i in bad)}"
         )
 
 
@@ -473,7 +476,9 @@ def _check_boxes(boxes, resolution, where: str) -> np.ndarray:
     if arr.size == 0:
         return np.zeros((0, BOX_DIM), np.float32)
     if arr.ndim != 2 or arr.shape[1] != BOX_DIM:
-        raise DatasetError(f"{where}: boxes must be (N, 7) = x, y, z, w, l, h, theta; found shape {arr.shape}")
+        raise DatasetError(
+            f"{where}: boxes must be (N, 7) = x, y, z, w, l, h, theta; found shape {arr.shape}"
+        )
     try:
         arr = validate_boxes(arr, name=where).astype(np.float32)
     except ValueError as e:
@@ -484,7 +489,8 @@ def _check_boxes(boxes, resolution, where: str) -> np.ndarray:
     if outside.any():
         i = int(np.argmax(outside))
         raise DatasetError(
-            f"{where}: box {i} centre {centres[i].tolist()} lies outside the grid [0, {res.astype(int).tolist()}] "
+            f"{where}: box {i} centre {centres[i].tolist()} lies outside the grid "
+            f"[0, {res.astype(int).tolist()}] "
             "(boxes must be in voxel units, not metres)"
         )
     return arr
@@ -494,7 +500,9 @@ def _check_aabb(aabb: np.ndarray, n_boxes: int, path: Path) -> np.ndarray:
     if aabb.size == 0:
         aabb = aabb.reshape(0, AABB_DIM)
     if aabb.ndim != 2 or aabb.shape[1] != AABB_DIM:
-        raise DatasetError(f"{path}: aabb must be (N, 6) = xmin, ymin, zmin, xmax, ymax, zmax; found {aabb.shape}")
+        raise DatasetError(
+            f"{path}: aabb must be (N, 6) = xmin, ymin, zmin, xmax, ymax, zmax; found {aabb.shape}"
+        )
     if len(aabb) != n_boxes:
         raise DatasetError(f"{path}: {len(aabb)} aabb boxes but {n_boxes} obb boxes")
     try:
@@ -610,5 +618,7 @@ def validate_dataset(root, split_file, *, density: str | None = None, progress: 
     summary["boxes_per_scene"] = summary["n_boxes"] / loaded if loaded else 0.0
     summary["mean_alpha"] = alpha_sum / voxels if voxels else 0.0
     summary["occupied_fraction"] = occupied / voxels if voxels else 0.0
-    summary["ok"] = not summary["errors"] and not any(summary["missing"].values()) and not summary["duplicates"]
+    summary["ok"] = not (
+        summary["errors"] or any(summary["missing"].values()) or summary["duplicates"]
+    )
     return summary

@@ -54,7 +54,9 @@ def inside_box(points, box, margin=0.0):
     d = points - np.array([x, y, z])
     u = d[..., 0] * math.cos(t) + d[..., 1] * math.sin(t)
     v = -d[..., 0] * math.sin(t) + d[..., 1] * math.cos(t)
-    return (np.abs(u) <= w / 2 - margin) & (np.abs(v) <= l / 2 - margin) & (np.abs(d[..., 2]) <= h / 2 - margin)
+    return (
+        (np.abs(u) <= w / 2 - margin) & (np.abs(v) <= l / 2 - margin) & (np.abs(d[..., 2]) <= h / 2 - margin)
+    )
 
 
 def object_grid(shape=SHAPE, objects=OBJECTS, samples=4):
@@ -88,7 +90,7 @@ def check_encloses(grid, boxes, min_fraction=0.95):
         occupied = grid[..., k] > 0.5
         assert occupied.sum() > 50, f"object {k} vanished"
         enclosed = inside_box(centres[occupied], boxes[k]).mean()
-        assert enclosed >= min_fraction, f"object {k}: only {enclosed:.3f} of its voxels inside box {boxes[k]}"
+        assert enclosed >= min_fraction, f"object {k}: {enclosed:.3f} of its voxels in box {boxes[k]}"
         interior = inside_box(centres, boxes[k], margin=0.5)
         filled = occupied[interior].mean()
         assert filled >= min_fraction, f"object {k}: box {boxes[k]} only {filled:.3f} filled"
@@ -247,8 +249,10 @@ def test_mask_follows_the_grid():
         assert out.mask.dtype == bool and out.mask.sum() == mask.sum()
         np.testing.assert_array_equal(np.asarray(out.grid)[~np.asarray(out.mask)], 0.0)
         assert (np.asarray(out.grid)[np.asarray(out.mask)] > 0).all()
-    out = augment_scene(jax.random.key(0), grid, boxes, box_mask, mask=mask, p_flip=0.0, p_rot90=0.0, p_rotate=1.0,
-                        max_angle=0.0, scale_range=(1.0, 1.0))
+    out = augment_scene(
+        jax.random.key(0), grid, boxes, box_mask, mask=mask,
+        p_flip=0.0, p_rot90=0.0, p_rotate=1.0, max_angle=0.0, scale_range=(1.0, 1.0),
+    )
     np.testing.assert_array_equal(np.asarray(out.mask), mask)
 
 
@@ -258,7 +262,8 @@ def test_augment_batch_matches_per_scene_calls():
     objects_b = np.array([[9.0, 4.5, 3.0, 5.0, 4.0, 4.0, -0.2], [4.0, 10.0, 4.0, 4.0, 4.0, 4.0, 0.0]])
     items = []
     for shape, objects in (((12, 10, 8), objects_a), ((14, 16, 8), objects_b)):
-        grid = np.concatenate([np.zeros((*shape, 3), np.float32), object_grid(shape, objects).max(-1, keepdims=True)], -1)
+        alpha = object_grid(shape, objects).max(-1, keepdims=True)
+        grid = np.concatenate([np.zeros((*shape, 3), np.float32), alpha], -1)
         items.append((grid, objects.astype(np.float32)))
     batch = pad_batch(items, multiple=8, square_xy=True)
     assert batch.grid.shape == (2, 16, 16, 8, 4)
@@ -339,7 +344,8 @@ def test_box_corners_follow_the_content_map(box, name, angle, scale):
     boxes = np.array([box], np.float32)
     mask = np.ones(1, bool)
     out = BOX_MAPS[name](boxes, mask, angle, scale)
-    expected = transform_points(name, np.asarray(box_corners(boxes[0]), np.float64), TINY.shape[:3], angle, scale)
+    corners = np.asarray(box_corners(boxes[0]), np.float64)
+    expected = transform_points(name, corners, TINY.shape[:3], angle, scale)
     assert same_corner_sets(np.asarray(box_corners(out[0]), np.float64), expected, atol=1e-3)
 
 

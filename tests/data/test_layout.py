@@ -39,7 +39,8 @@ def test_round_trip_every_key(tmp_path):
     grid = random_grid(rng, density="ngp_exp")
     extra = {"scale": np.float32(1.25), "offset": np.array([0.1, 0.2, 0.3]), "from_mitsuba": np.array(True)}
     path = layout.save_scene(
-        tmp_path, "room_0", grid, BBOX_MIN, BBOX_MAX, BOXES, density="ngp_exp", categories=["bed", "lamp"], extra=extra
+        tmp_path, "room_0", grid, BBOX_MIN, BBOX_MAX, BOXES,
+        density="ngp_exp", categories=["bed", "lamp"], extra=extra,
     )
     assert path == tmp_path / "features" / "room_0.npz"
 
@@ -85,7 +86,9 @@ def test_round_trip_every_key(tmp_path):
 
 def test_uncompressed_no_labels_no_boxes(tmp_path):
     rng = np.random.default_rng(1)
-    layout.save_scene(tmp_path, "empty", random_grid(rng), BBOX_MIN, BBOX_MAX, np.zeros((0, 7)), density="alpha", compress=False)
+    layout.save_scene(
+        tmp_path, "empty", random_grid(rng), BBOX_MIN, BBOX_MAX, np.zeros((0, 7)), density="alpha", compress=False
+    )
     scene = layout.load_scene(tmp_path, "empty")
     assert scene.boxes.shape == (0, 7) and scene.aabb.shape == (0, 6) and scene.categories is None
 
@@ -144,7 +147,10 @@ def test_released_4d_with_aabb(tmp_path):
     rng = np.random.default_rng(2)
     grid = random_grid(rng)
     (tmp_path / "features").mkdir()
-    np.savez(tmp_path / "features" / "hs.npz", rgbsigma=grid, resolution=np.array(RES), bbox_min=BBOX_MIN, bbox_max=BBOX_MAX)
+    np.savez(
+        tmp_path / "features" / "hs.npz",
+        rgbsigma=grid, resolution=np.array(RES), bbox_min=BBOX_MIN, bbox_max=BBOX_MAX,
+    )
     (tmp_path / "obb").mkdir()
     np.save(tmp_path / "obb" / "hs.npy", BOXES.astype(np.float64))
     (tmp_path / "aabb").mkdir()
@@ -157,7 +163,9 @@ def test_released_4d_with_aabb(tmp_path):
 @pytest.fixture
 def good_scene(tmp_path):
     rng = np.random.default_rng(3)
-    layout.save_scene(tmp_path, "s", random_grid(rng), BBOX_MIN, BBOX_MAX, BOXES, density="alpha", categories=["a", "b"])
+    layout.save_scene(
+        tmp_path, "s", random_grid(rng), BBOX_MIN, BBOX_MAX, BOXES, density="alpha", categories=["a", "b"]
+    )
     return tmp_path
 
 
@@ -247,7 +255,10 @@ def test_bad_boxes(good_scene):
         (np.zeros((7,), np.float32), ["(N, 7)", "(7,)"]),
         (np.array([[1, 1, 1, -1, 1, 1, 0]], np.float32), ["negative size"]),
         (np.array([[1, 1, np.inf, 1, 1, 1, 0]], np.float32), ["non-finite"]),
-        (np.array([[1, 1, 1, 1, 1, 1, 0], [6.5, 1, 1, 1, 1, 1, 0]], np.float32), ["box 1", "outside the grid", "voxel units"]),
+        (
+            np.array([[1, 1, 1, 1, 1, 1, 0], [6.5, 1, 1, 1, 1, 1, 0]], np.float32),
+            ["box 1", "outside the grid", "voxel units"],
+        ),
         (np.array([[1, -0.5, 1, 1, 1, 1, 0]], np.float32), ["box 0", "outside the grid"]),
     ]
     for boxes, fragments in cases:
@@ -280,9 +291,9 @@ def test_corrupt_features_file(good_scene):
 def test_save_scene_rejects_bad_input(tmp_path):
     rng = np.random.default_rng(4)
     grid = random_grid(rng)
-    save = lambda **kw: layout.save_scene(  # noqa: E731
-        tmp_path, kw.pop("name", "x"), kw.pop("grid", grid), BBOX_MIN, BBOX_MAX, kw.pop("boxes", BOXES), density=kw.pop("density", "alpha"), **kw
-    )
+    def save(name="x", grid=grid, boxes=BOXES, density="alpha", **kw):
+        return layout.save_scene(tmp_path, name, grid, BBOX_MIN, BBOX_MAX, boxes, density=density, **kw)
+
     with pytest.raises(ValueError, match="outside the grid"):
         save(boxes=BOXES * 10)
     with pytest.raises(ValueError, match="1 categories for 2 boxes"):
@@ -316,18 +327,23 @@ def test_split_round_trip_and_errors(tmp_path):
         layout.load_split(tmp_path / "partial.npz")
     with pytest.raises(MissingFileError, match="nope.npz"):
         layout.load_split(tmp_path / "nope.npz")
-    np.savez(tmp_path / "obj.npz", train_scenes=np.array(["a", None], dtype=object), val_scenes=[], test_scenes=[])
+    objects = np.array(["a", None], dtype=object)
+    np.savez(tmp_path / "obj.npz", train_scenes=objects, val_scenes=[], test_scenes=[])
     with pytest.raises(DatasetError, match=r"obj\.npz: cannot read split file"):
         layout.load_split(tmp_path / "obj.npz")
     # bytes names (as some released splits store them) decode to str.
-    np.savez(tmp_path / "bytes.npz", train_scenes=np.array([b"a"]), val_scenes=np.array([b"b"]), test_scenes=np.array([b"c"]))
+    np.savez(
+        tmp_path / "bytes.npz",
+        train_scenes=np.array([b"a"]), val_scenes=np.array([b"b"]), test_scenes=np.array([b"c"]),
+    )
     assert layout.load_split(tmp_path / "bytes.npz") == {"train": ["a"], "val": ["b"], "test": ["c"]}
 
 
 def test_validate_dataset(tmp_path):
     rng = np.random.default_rng(5)
     for name in ("a", "b", "c", "extra"):
-        layout.save_scene(tmp_path, name, random_grid(rng), BBOX_MIN, BBOX_MAX, BOXES[: 1 + (name == "b")], density="alpha")
+        boxes = BOXES[: 1 + (name == "b")]
+        layout.save_scene(tmp_path, name, random_grid(rng), BBOX_MIN, BBOX_MAX, boxes, density="alpha")
     np.save(tmp_path / "obb" / "c.npy", np.zeros((1, 5), np.float32))  # broken
     split = layout.save_split(tmp_path / "x_split.npz", ["a", "b"], ["c"], ["gone"])
     summary = layout.validate_dataset(tmp_path, split, progress=False)
