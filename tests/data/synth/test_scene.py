@@ -1,0 +1,215 @@
+"""Procedural rooms: labels against the geometry, non-interpenetration, grid, determinism."""
+
+import numpy as np
+import pytest
+import shapely.geometry
+
+from nerfrpn_jax.boxes.convention import box_corners_bev
+from nerfrpn_jax.data.synth import CATEGORIES
+from nerfrpn_jax.data.synth.placement import MAX_OBJECTS, MIN_OBJECTS, lay_out
+from nerfrpn_jax.data.synth.primitives import BACKGROUND, BOX, CLUTTER
+from nerfrpn_jax.data.synth.room import make_room
+from nerfrpn_jax.data.synth.scene import generate_scene
+
+SEEDS = (11, 12, 13)
+
+
+@pytest.fixture(scope="module")
+def scenes():
+    return [generate_scene(s, 40) for s in SEEDS]
+
+
+def _object_parts(scene, k):
+    return np.flatnonzero(scene.parts.owner == k)
+
+
+def _sample_in_parts(parts, ids, rng, n_per_part=64):
+    """Uniform points inside each listed part (world metres), by local sampling + rejection."""
+    out = []
+    for p in ids:
+        half = 0.5 * parts.size[p]
+        local = rng.uniform(-1, 1, (n_per_part * 3, 3)) * half * 0.999
+        if parts.kind[p] != BOX:
+            t = local[:, 2] / (2 * half[2]) + 0.5
+            scale = parts.taper[p, 0] + (parts.taper[p, 1] - parts.taper[p, 0]) * t
+            keep = (local[:, 0] / half[0]) ** 2 + (local[:, 1] / half[1]) ** 2 < (0.999 * scale) ** 2
+            local = local[keep]
+        local = local[:n_per_part]
+        c, s = np.cos(parts.yaw[p]), np.sin(parts.yaw[p])
+        world = np.stack([c * local[:, 0] - s * local[:, 1], s * local[:, 0] + c * local[:, 1], local[:, 2]], 1)
+        out.append(world + parts.centre[p])
+    return np.concatenate(out)
+
+
+def _strictly_inside(parts, ids, points, margin=1e-4):
+    """(N,) bool: the point lies inside one of the listed parts by more than ``margin`` (metres)."""
+    inside = np.zeros(len(points), bool)
+    for p in ids:
+        d = points - parts.centre[p]
+        c, s = np.cos(parts.yaw[p]), np.sin(parts.yaw[p])
+        lx, ly, lz = c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], d[:, 2]
+        half = 0.5 * parts.size[p] - margin
+        in_z = np.abs(lz) < half[2]
+        if parts.kind[p] == BOX:
+            inside |= (np.abs(lx) < half[0]) & (np.abs(ly) < half[1]) & in_z
+        else:
+            t = np.clip(lz / parts.size[p, 2] + 0.5, 0, 1)
+            scale = parts.taper[p, 0] + (parts.taper[p, 1] - parts.taper[p, 0]) * t
+            inside |= ((lx / (half[0] * scale)) ** 2 + (ly / (half[1] * scale)) ** 2 < 1) & in_z
+    return inside
+
+
+def test_object_counts_and_categories():
+    counts, cats = [], set()
+    for seed in range(10):
+        rng = np.random.default_rng(seed)
+        _, lay = lay_out(make_room(rng), rng)
+        counts.append(len(lay.objects))
+        cats |= {o.category for o in lay.objects}
+    assert all(MIN_OBJECTS <= n <= MAX_OBJECTS for n in counts), counts
+    assert len(cats) >= 10, cats
+    assert cats <= set(CATEGORIES)
+
+
+def test_objects_stand_on_the_floor(scenes):
+    for scene in scenes:
+        bottoms = scene.boxes_world[:, 2] - 0.5 * scene.boxes_world[:, 5]
+        np.testing.assert_allclose(bottoms, 0.0, atol=1e-5)
+        lo, _ = scene.parts.world_aabb()
+        for k in range(len(scene.categories)):
+            assert lo[_object_parts(scene, k), 2].min() == pytest.approx(0.0, abs=1e-9)
+
+
+def test_label_boxes_are_tight_around_their_parts(scenes):
+    """Each part's points lie inside its object's box; the box is touched on all 6 sides."""
+    rng = np.random.default_rng(0)
+    for scene in scenes:
+        for k, b in enumerate(scene.boxes_world.astype(np.float64)):
+            ids = _object_parts(scene, k)
+            pts = _sample_in_parts(scene.parts, ids, rng, 200)
+            d = pts - b[:3]
+            c, s = np.cos(b[6]), np.sin(b[6])
+            local = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], d[:, 2]], 1)
+            half = 0.5 * b[3:6]
+            assert (np.abs(local) <= half + 1e-4).all(), (scene.name, k)
+            # Tight: the samples reach close to every face (within 8 % of the size or 5 cm).
+            reach = np.abs(local).max(axis=0)
+            assert (reach >= half - np.maximum(0.08 * 2 * half, 0.05)).all(), (scene.name, k, reach, half)
+
+
+def test_no_two_objects_interpenetrate(scenes):
+    rng = np.random.default_rng(1)
+    for scene in scenes:
+        corners = np.asarray(box_corners_bev(scene.boxes_world))
+        polys = [shapely.geometry.Polygon(c) for c in corners]
+        n = len(polys)
+        for i in range(n):
+            for j in range(i + 1, n):
+                assert polys[i].intersection(polys[j]).area < 1e-6, (scene.name, i, j)
+        # Primitive level: no sample of one object lies inside another object's parts.
+        for i in range(n):
+            pts = _sample_in_parts(scene.parts, _object_parts(scene, i), rng)
+            others = np.flatnonzero((scene.parts.owner >= 0) & (scene.parts.owner != i))
+            assert not _strictly_inside(scene.parts, others, pts).any(), (scene.name, i)
+            shell = np.flatnonzero(scene.parts.owner == BACKGROUND)
+            assert not _strictly_inside(scene.parts, shell, pts, margin=2e-3).any(), (scene.name, i)
+
+
+def test_some_objects_touch_walls_or_each_other(scenes):
+    touching = 0
+    for scene in scenes:
+        corners = np.asarray(box_corners_bev(scene.boxes_world))
+        polys = [shapely.geometry.Polygon(c) for c in corners]
+        for i in range(len(polys)):
+            for j in range(i + 1, len(polys)):
+                touching += polys[i].distance(polys[j]) < 0.01
+    assert touching >= 2
+
+
+def test_grid_frame_and_voxel_boxes(scenes):
+    for scene in scenes:
+        f = scene.frame
+        assert max(f.resolution) == 40
+        np.testing.assert_allclose(f.voxel_size, f.voxel_size[0], rtol=1e-9)
+        assert (np.asarray(f.bbox_min) <= scene.room.grid_min + 1e-9).all()
+        assert (np.asarray(f.bbox_max) >= scene.room.grid_max - 1e-9).all()
+        assert scene.rgbsigma.shape == tuple(f.resolution) + (4,)
+        assert scene.rgbsigma.dtype == np.float32
+        assert 0.0 <= scene.rgbsigma.min() and scene.rgbsigma.max() <= 1.0
+        vs = f.voxel_size[0]
+        expected = scene.boxes_world.astype(np.float64).copy()
+        expected[:, :3] = (expected[:, :3] - np.asarray(f.bbox_min)) / vs
+        expected[:, 3:6] /= vs
+        np.testing.assert_allclose(scene.boxes_voxel, expected, rtol=1e-5, atol=1e-4)
+        b = scene.boxes_world
+        # canonical: w >= l, theta in [-pi/2, pi/2) up to float32 rounding
+        assert (b[:, 3] >= b[:, 4]).all() and (b[:, 6] >= -np.pi / 2 - 1e-6).all() and (b[:, 6] < np.pi / 2).all()
+
+
+def test_boxes_contain_their_voxels(scenes):
+    """Voxels an object dominates lie in its box; boxes hold far more density than free space."""
+    for scene in scenes:
+        alpha = scene.alpha.reshape(-1)
+        owner = scene.owner_grid().reshape(-1)
+        idx = np.indices(scene.alpha.shape).reshape(3, -1).T + 0.5  # voxel centres (voxel units)
+        near_any = np.zeros(alpha.size, bool)
+        box_means = []
+        for k, b in enumerate(scene.boxes_voxel.astype(np.float64)):
+            d = idx - b[:3]
+            c, s = np.cos(b[6]), np.sin(b[6])
+            local = np.abs(np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], d[:, 2]], 1))
+            near = (local <= 0.5 * b[3:6] + 0.75).all(axis=1)  # within 3/4 voxel of the box
+            near_any |= near
+            mine = (owner == k) & (alpha > 0.05)
+            assert mine.any(), (scene.name, k)
+            assert near[mine].all(), (scene.name, k)
+            inside = (local <= 0.5 * b[3:6]).all(axis=1)
+            box_means.append(alpha[inside].mean())
+        lo = np.asarray(scene.frame.world_to_voxel_points(scene.room.interior_min)) + 1.0
+        hi = np.asarray(scene.frame.world_to_voxel_points(scene.room.interior_max)) - 1.0
+        free = ((idx > lo) & (idx < hi)).all(axis=1) & ~near_any
+        assert free.mean() > 0.2
+        free_mean = alpha[free].mean()
+        assert free_mean < 0.01, free_mean
+        assert min(box_means) > max(10 * free_mean, 0.005), (scene.name, box_means, free_mean)
+        assert np.median(box_means) > 0.05, box_means
+
+
+def test_owner_codes(scenes):
+    for scene in scenes:
+        owner = scene.owner_grid()
+        assert (owner == BACKGROUND).any() and (owner == CLUTTER).any()
+        assert set(np.unique(scene.parts.owner)) >= set(range(len(scene.categories)))
+
+
+def test_deterministic_per_seed():
+    a = generate_scene(5, 24)
+    b = generate_scene(5, 24)
+    c = generate_scene(6, 24)
+    assert np.array_equal(a.rgbsigma, b.rgbsigma)
+    assert np.array_equal(a.boxes_voxel, b.boxes_voxel) and a.categories == b.categories
+    assert a.rgbsigma.shape != c.rgbsigma.shape or not np.array_equal(a.rgbsigma, c.rgbsigma)
+    # The layout does not depend on the grid resolution.
+    d = generate_scene(5, 32)
+    np.testing.assert_allclose(a.boxes_world, d.boxes_world)
+
+
+def test_corrupted_scene_keeps_labels():
+    clean = generate_scene(7, 24)
+    noisy = generate_scene(7, 24, corrupt="nerf")
+    again = generate_scene(7, 24, corrupt="nerf")
+    np.testing.assert_array_equal(clean.boxes_voxel, noisy.boxes_voxel)
+    assert np.array_equal(noisy.rgbsigma, again.rgbsigma)
+    assert not np.array_equal(clean.alpha, noisy.alpha)
+    assert noisy.corruption == {"hollow": 2.0, "blur": 0.7, "floaters": 12.0, "noise": 0.03}
+
+
+def test_room_options():
+    s = generate_scene(3, 24, room_size=(4.0, 3.0, 2.6), room_type="bedroom", has_ceiling=False)
+    assert s.room_type == "bedroom" and "bed" in s.categories
+    np.testing.assert_allclose(s.room.size, (4.0, 3.0, 2.6))
+    assert s.frame.resolution[0] == 24
+    with pytest.raises(ValueError, match="room type"):
+        generate_scene(3, 24, room_type="garage")
+    with pytest.raises(ValueError, match="size"):
+        generate_scene(3, 24, room_size=(1.0, 3.0, 2.6))
