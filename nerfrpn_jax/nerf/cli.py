@@ -1,0 +1,363 @@
+"""`nerfrpn nerf ...`: fit a field to posed images, render it, sample the detection grid,
+import / export instant-ngp snapshots.
+
+  nerfrpn nerf fit --data SCENE_DIR --out RUN_DIR [--steps N]
+  nerfrpn nerf render --run RUN_DIR --out view.png [--frame K]
+  nerfrpn nerf sample --run RUN_DIR --out FEATURES.npz [--max-res R] [--bbox-from FEATURES.npz]
+  nerfrpn nerf import-ngp SNAPSHOT(.msgpack|.ingp) --out FEATURES.npz [--max-res R]
+  nerfrpn nerf export-ngp --run RUN_DIR --out SNAPSHOT(.ingp|.msgpack) [--padding 16|8]
+
+Heavy imports (jax, the field code) happen inside the run functions.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "nerf", help="fit, render and sample radiance fields",
+        description="Fit a hash-grid radiance field to posed images, render it, sample the "
+                    "detection grid from it, and read/write instant-ngp snapshots.",
+    )
+    sub = parser.add_subparsers(dest="nerf_command", metavar="SUBCOMMAND")
+    sub.required = True
+
+    fit = sub.add_parser(
+        "fit", help="fit a field to a transforms.json scene",
+        description="Fit a field to SCENE_DIR/transforms.json (or transforms_train.json) and write "
+                    "RUN_DIR (config, cameras, orbax checkpoints, metrics.json with held-out PSNR).",
+    )
+    fit.add_argument("--data", required=True, help="scene folder with transforms.json and images")
+    fit.add_argument("--out", required=True, help="run folder to write")
+    fit.add_argument("--steps", type=int, default=None, help="training steps (default from TrainConfig)")
+    fit.add_argument("--batch-rays", type=int, default=None, help="rays per step")
+    fit.add_argument("--samples-per-ray", type=int, default=None, help="field evaluations per ray")
+    fit.add_argument("--seed", type=int, default=0, help="seed (default 0)")
+    fit.add_argument("--holdout-every", type=int, default=None,
+                     help="hold out every n-th frame of a single transforms.json (0: none)")
+    fit.add_argument("--no-depth", action="store_true", help="ignore depth files")
+    fit.add_argument("--quiet", action="store_true", help="no progress bar")
+    fit.set_defaults(func=run_fit)
+
+    rend = sub.add_parser(
+        "render", help="render one camera of a run to a PNG",
+        description="Render camera K (transforms.json frame order; default: the first held-out "
+                    "frame) of a run; prints the PSNR when the ground-truth image is readable.",
+    )
+    rend.add_argument("--run", required=True, help="run folder")
+    rend.add_argument("--out", required=True, help="output PNG")
+    rend.add_argument("--frame", type=int, default=None, help="frame index K")
+    rend.add_argument("--depth-out", default=None, help="also write a depth PNG here")
+    rend.set_defaults(func=run_render)
+
+    samp = sub.add_parser(
+        "sample", help="sample the detection grid (released features npz layout)",
+        description="Sample RGB (averaged over the training view directions) and alpha = "
+                    "1 - exp(-sigma * delta) on voxel centres. With --bbox-from the grid reuses that "
+                    "file's bbox_min/bbox_max/resolution (voxel for voxel) and its boxes. The file is "
+                    "written with nerfrpn_jax.data.layout.save_scene: into ROOT/features/NAME.npz "
+                    "(with ROOT/obb, ROOT/aabb) when --out is such a path, else to --out alone.",
+    )
+    samp.add_argument("--run", required=True, help="run folder")
+    samp.add_argument("--out", required=True, help="output features .npz")
+    _grid_args(samp)
+    samp.add_argument("--max-dirs", type=int, default=32, help="at most this many view directions (default 32)")
+    samp.set_defaults(func=run_sample)
+
+    imp = sub.add_parser(
+        "import-ngp", help="sample the detection grid from an instant-ngp snapshot",
+        description="Read an instant-ngp .msgpack/.ingp snapshot (hash grid + MLPs, fp16 params, "
+                    "padding 16 or 8), map it back to the scene frame and sample it like `sample` "
+                    "(RGB averaged over directions on a sphere). Default box: the occupied cells "
+                    "of the snapshot's density grid, else its aabb cube.",
+    )
+    imp.add_argument("snapshot", help="instant-ngp snapshot (.msgpack or .ingp)")
+    imp.add_argument("--out", required=True, help="output features .npz")
+    _grid_args(imp)
+    imp.add_argument("--bbox-min", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
+                     help="world box to sample (metres, scene frame)")
+    imp.add_argument("--bbox-max", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"))
+    imp.add_argument("--n-dirs", type=int, default=32, help="directions on the sphere (default 32)")
+    imp.set_defaults(func=run_import)
+
+    exp = sub.add_parser(
+        "export-ngp", help="write a run's field as an instant-ngp snapshot",
+        description="Write the field of a run in instant-ngp's snapshot layout (fp16 params, "
+                    ".ingp = gzip, .msgpack = raw).",
+    )
+    exp.add_argument("--run", required=True, help="run folder")
+    exp.add_argument("--out", required=True, help="output .ingp or .msgpack")
+    exp.add_argument("--padding", type=int, choices=(16, 8), default=16, help="MLP width padding (default 16)")
+    exp.add_argument("--no-density-grid", action="store_true", help="omit the 128^3 density grid")
+    exp.set_defaults(func=run_export)
+
+
+def _grid_args(p) -> None:
+    p.add_argument("--max-res", type=int, default=160, help="voxels along the longest side (default 160)")
+    p.add_argument("--bbox-from", default=None, help="features .npz whose bbox_min/bbox_max/resolution to reuse")
+    p.add_argument("--enlarge", type=float, default=None,
+                   help="fraction of the box added on every side (default 0.02; not with --bbox-from)")
+    p.add_argument("--delta", type=float, default=0.01, help="alpha = 1 - exp(-sigma * delta) (default 0.01)")
+    p.add_argument("--density-out", choices=("alpha", "ngp_exp"), default="alpha",
+                   help="store alpha (default) or the raw log density (mode ngp_exp)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+# ----------------------------------------------------------------------------- commands
+
+
+def run_fit(args) -> int:
+    import dataclasses
+
+    from nerfrpn_jax.nerf import rays, train
+
+    config = train.TrainConfig(seed=args.seed)
+    overrides = {"steps": args.steps, "batch_rays": args.batch_rays, "holdout_every": args.holdout_every}
+    config = dataclasses.replace(config, **{k: v for k, v in overrides.items() if v is not None})
+    render_config = train.DEFAULT_RENDER
+    if args.samples_per_ray:
+        render_config = dataclasses.replace(render_config, n_samples=args.samples_per_ray)
+    scene = rays.read_scene(args.data, holdout_every=config.holdout_every, with_depth=not args.no_depth)
+    metrics = train.fit(
+        args.data, args.out, config, render_config=render_config, progress=not args.quiet, scene=scene
+    )
+    print(json.dumps(metrics, indent=2))
+    print(f"held-out PSNR {metrics['psnr_test']:.2f} dB over {len(metrics['psnr_test_views'])} "
+          f"{metrics['eval_split']} views; wrote {os.path.join(args.out, train.METRICS_FILE)}")
+    return 0
+
+
+def run_render(args) -> int:
+    import numpy as np
+
+    from nerfrpn_jax.nerf import train
+    from nerfrpn_jax.nerf.images import write_depth_png, write_png
+
+    run = train.load_run(args.run)
+    cameras, index, target = _frame(run, args.run, args.frame)
+    rgb, depth = train.render_image(
+        run.params, run.grid, cameras, index, run.field_config, run.render_config, run.train_config.background
+    )
+    write_png(args.out, rgb)
+    message = f"wrote {args.out} ({cameras.width}x{cameras.height}, frame {args.frame if args.frame is not None else 'default'})"
+    if target is not None:
+        message += f"; PSNR {train.psnr(float(np.mean((np.clip(rgb, 0, 1) - target) ** 2))):.2f} dB"
+    if args.depth_out:
+        write_depth_png(args.depth_out, depth)
+    print(message)
+    return 0
+
+
+def _frame(run, run_dir, frame):
+    """(cameras, index, ground-truth image or None) of frame K of the run's scene."""
+    import numpy as np
+
+    from nerfrpn_jax.nerf import rays
+
+    with open(os.path.join(run_dir, "cameras.json")) as f:
+        cams = json.load(f)
+    all_cams = rays.Cameras.from_dict(cams["all"])
+    test_indices = cams.get("test_indices", [])
+    if frame is None:
+        frame = test_indices[0] if test_indices else 0
+    if not 0 <= frame < len(all_cams):
+        raise ValueError(f"--frame {frame}: the scene has frames 0..{len(all_cams) - 1}")
+    target = None
+    data = cams.get("data_dir")
+    if data:
+        path = rays._resolve_image(data, all_cams.names[frame])
+        if path is not None:
+            try:
+                image = rays._read_image(path, f"frame {frame}", path)
+                rgb = image[..., :3].astype(np.float32) / 255.0
+                if image.shape[-1] == 4:
+                    a = image[..., 3:].astype(np.float32) / 255.0
+                    rgb = rgb * a + np.float32(run.train_config.background) * (1 - a)
+                if rgb.shape[:2] == (all_cams.height, all_cams.width):
+                    target = rgb
+            except ValueError:
+                target = None
+    return all_cams, frame, target
+
+
+def _grid_from(args, default_box):
+    """The sampling GridFrame, and (boxes, categories) from --bbox-from when it has them."""
+    from nerfrpn_jax.nerf import sampler
+
+    boxes, categories = None, None
+    if args.bbox_from:
+        if args.enlarge is not None:
+            raise ValueError("--enlarge cannot be combined with --bbox-from (the grid is reused as is)")
+        grid, boxes, categories = _read_reference_grid(args.bbox_from)
+        return grid, boxes, categories
+    lo, hi = default_box
+    enlarge = sampler.DEFAULT_ENLARGE if args.enlarge is None else args.enlarge
+    return sampler.grid_for_box(lo, hi, args.max_res, enlarge), boxes, categories
+
+
+def _read_reference_grid(path):
+    import numpy as np
+
+    from nerfrpn_jax.boxes import GridFrame
+    from nerfrpn_jax.data import layout
+
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            keys = set(data.files)
+            missing = {"bbox_min", "bbox_max"} - keys
+            if missing:
+                raise ValueError(f"{path}: --bbox-from file lacks {', '.join(sorted(missing))}")
+            lo, hi = np.asarray(data["bbox_min"], np.float64), np.asarray(data["bbox_max"], np.float64)
+            if "resolution" in keys:
+                res = tuple(int(v) for v in np.asarray(data["resolution"]).reshape(-1))
+            elif "rgbsigma" in keys and data["rgbsigma"].ndim == 4:
+                res = tuple(data["rgbsigma"].shape[:3])
+            else:
+                raise ValueError(f"{path}: --bbox-from file has neither resolution nor a (W, L, H, 4) rgbsigma")
+    except (OSError, EOFError) as e:
+        raise ValueError(f"{path}: cannot read --bbox-from file ({e})") from e
+    grid = GridFrame(tuple(lo), tuple(hi), res)
+    boxes = categories = None
+    root, name = _layout_root(path)
+    if root is not None and os.path.isfile(layout.obb_path(root, name)):
+        boxes = np.load(layout.obb_path(root, name))
+        labels = layout.labels_path(root, name)
+        if os.path.isfile(labels):
+            with open(labels) as f:
+                categories = json.load(f)
+    return grid, boxes, categories
+
+
+def _layout_root(path):
+    """(root, name) when ``path`` is ROOT/features/NAME.npz, else (None, None)."""
+    from nerfrpn_jax.data import layout
+
+    parent = os.path.dirname(os.path.abspath(path))
+    if os.path.basename(parent) == layout.FEATURES_DIR and path.endswith(".npz"):
+        return os.path.dirname(parent), os.path.basename(path)[: -len(".npz")]
+    return None, None
+
+
+def write_features(out, rgbsigma, grid, density_mode, boxes=None, categories=None, extra=None) -> str:
+    """Writes a sampled grid with `layout.save_scene` (see `nerf sample --help`)."""
+    import shutil
+
+    import numpy as np
+
+    from nerfrpn_jax.data import layout
+
+    boxes = np.zeros((0, 7), np.float32) if boxes is None else boxes
+    root, name = _layout_root(out)
+    kwargs = dict(density=density_mode, categories=categories, extra=extra)
+    if root is not None:
+        return str(layout.save_scene(root, name, rgbsigma, grid.bbox_min, grid.bbox_max, boxes, **kwargs))
+    if not out.endswith(".npz"):
+        raise ValueError(f"--out {out}: expected a .npz path")
+    folder = os.path.dirname(os.path.abspath(out))
+    os.makedirs(folder, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=folder) as tmp:
+        stem = os.path.basename(out)[: -len(".npz")]
+        written = layout.save_scene(tmp, stem, rgbsigma, grid.bbox_min, grid.bbox_max, boxes, **kwargs)
+        shutil.move(str(written), out)
+    return out
+
+
+def _density_mode(args) -> str:
+    """The layout density mode of what `sample_grid` stored for --density-out."""
+    return "alpha" if args.density_out == "alpha" else "ngp_exp"
+
+
+def run_sample(args) -> int:
+    import numpy as np
+
+    from nerfrpn_jax.nerf import sampler, train
+
+    run = train.load_run(args.run)
+    grid, boxes, categories = _grid_from(args, (run.bbox_min, run.bbox_max))
+    directions = sampler.view_directions(run.train_cameras.forward, args.max_dirs)
+    rgbsigma = sampler.sample_grid_chunked(
+        run.params, run.field_config, grid, directions,
+        density_out=args.density_out, delta=args.delta, progress=not args.quiet,
+    )
+    extra = {"scale": np.float64(run.field_config.frame.scale),
+             "offset": np.asarray(run.field_config.frame.offset, np.float64),
+             "delta": np.float64(args.delta)}
+    path = write_features(args.out, rgbsigma, grid, _density_mode(args), boxes, categories, extra)
+    _report_grid(path, rgbsigma, grid, args)
+    return 0
+
+
+def _report_grid(path, rgbsigma, grid, args) -> None:
+    import numpy as np
+
+    from nerfrpn_jax.data.density import density_to_alpha
+
+    alpha = density_to_alpha(rgbsigma[..., 3], _density_mode(args))
+    print(f"wrote {path}: grid {grid.resolution[0]}x{grid.resolution[1]}x{grid.resolution[2]}, "
+          f"box {np.round(grid.bbox_min, 3).tolist()} .. {np.round(grid.bbox_max, 3).tolist()} m, "
+          f"occupied (alpha > 0.5) {float((alpha > 0.5).mean()):.3f}")
+
+
+def run_import(args) -> int:
+    import numpy as np
+
+    from nerfrpn_jax.nerf import ngp_snapshot, sampler
+
+    snap = ngp_snapshot.import_snapshot(args.snapshot)
+    print(f"{args.snapshot}: layout {snap.info['layout_matched']} (checked "
+          f"{snap.info['layouts_checked']}), per_level_scale {snap.info['per_level_scale']:.6f} "
+          f"({snap.info['per_level_scale_source']})")
+    if (args.bbox_min is None) != (args.bbox_max is None):
+        raise ValueError("--bbox-min and --bbox-max go together")
+    if args.bbox_min is not None:
+        box = (np.asarray(args.bbox_min), np.asarray(args.bbox_max))
+    else:
+        box = occupied_box(snap)
+    grid, boxes, categories = _grid_from(args, box)
+    directions = sampler.sphere_directions(args.n_dirs)
+    rgbsigma = sampler.sample_grid_chunked(
+        snap.params, snap.field_config, grid, directions,
+        density_out=args.density_out, delta=args.delta, progress=not args.quiet,
+    )
+    frame = snap.field_config.frame
+    extra = {"scale": np.float64(frame.scale), "offset": np.asarray(frame.offset, np.float64),
+             "aabb_scale": np.float64(frame.aabb_scale), "delta": np.float64(args.delta)}
+    path = write_features(args.out, rgbsigma, grid, _density_mode(args), boxes, categories, extra)
+    _report_grid(path, rgbsigma, grid, args)
+    return 0
+
+
+def occupied_box(snap):
+    """World box (metres) of the density grid's occupied cells (optical thickness > 0.01),
+    or of the field's cube when there is no density grid or nothing is occupied."""
+    import numpy as np
+
+    frame = snap.field_config.frame
+    if snap.density_grid is not None:
+        for cascade in range(snap.density_grid.shape[0]):
+            occ = snap.density_grid[cascade] > 0.01
+            if occ.any():
+                size = occ.shape[0]
+                idx = np.argwhere(occ)
+                half = 2.0 ** (cascade - 1)
+                lo_q = 0.5 - half + idx.min(0) / size * 2 * half
+                hi_q = 0.5 - half + (idx.max(0) + 1) / size * 2 * half
+                a, b = frame.field_to_world(lo_q), frame.field_to_world(hi_q)
+                return np.minimum(a, b), np.maximum(a, b)
+    return frame.world_aabb()
+
+
+def run_export(args) -> int:
+    from nerfrpn_jax.nerf import ngp_snapshot, train
+
+    run = train.load_run(args.run)
+    snap = ngp_snapshot.export_snapshot(
+        args.out, run.params, run.field_config, padding=args.padding, density_grid=not args.no_density_grid
+    )
+    print(f"wrote {args.out}: n_params {snap['snapshot']['n_params']} (padding {args.padding}), "
+          f"scale {run.field_config.frame.scale:.6g}, offset {list(run.field_config.frame.offset)}")
+    return 0

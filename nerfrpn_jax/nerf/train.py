@@ -1,0 +1,452 @@
+"""Fitting a field to posed images: the train step, the loop, run folders and evaluation.
+
+A run folder (``RUN_DIR``) holds
+
+* ``config.json``: field, render, occupancy and training configs, the scene box;
+* ``cameras.json``: the training and held-out cameras (render and sample need no images);
+* ``checkpoints/<step>/``: orbax checkpoints of params, optimizer state and occupancy grid;
+* ``metrics.json``: held-out PSNR and timing, written at the end of `fit`.
+
+The train step is one jitted pure function ``(state, grid, batch, key) -> (state, stats)``.
+Ray batches are drawn on the host (uniform over all training pixels), so the compiled
+step does not depend on the number of images. With images that have an alpha channel the
+background is a random colour per ray (and the target is composited onto it), otherwise a
+fixed colour (`TrainConfig.background`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import math
+import os
+import time
+from typing import Any, NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from nerfrpn_jax.nerf import field as field_lib
+from nerfrpn_jax.nerf import hashgrid, occupancy, rays, render
+
+CONFIG_FILE = "config.json"
+CAMERAS_FILE = "cameras.json"
+METRICS_FILE = "metrics.json"
+CHECKPOINT_DIR = "checkpoints"
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Attributes:
+      steps: optimisation steps.
+      batch_rays: rays per step.
+      lr, lr_final: Adam learning rate, decayed exponentially from lr to lr_final.
+      adam_b1, adam_b2, adam_eps: Adam moments (instant-ngp: 0.9, 0.99, 1e-15).
+      mlp_weight_decay: L2 on the MLP weights (not the hash table), instant-ngp's 1e-6.
+      depth_weight: weight of the L1 depth loss (in field units) when depth is given.
+      occupancy_every: steps between occupancy-grid updates.
+      occupancy_start: first step with an update (before it all cells are occupied).
+      background: (3,) colour behind the scene for images without alpha, and for eval.
+      holdout_every: every n-th frame of a single transforms.json is held out.
+      field_margin: the field's cube extends this fraction beyond the scene box.
+      seed: the run's seed (init, ray batches, jitter).
+      checkpoint_every: steps between checkpoints (the last step is always saved).
+    """
+
+    steps: int = 1500
+    batch_rays: int = 2048
+    lr: float = 1e-2
+    lr_final: float = 1e-3
+    adam_b1: float = 0.9
+    adam_b2: float = 0.99
+    adam_eps: float = 1e-15
+    mlp_weight_decay: float = 1e-6
+    depth_weight: float = 0.1
+    occupancy_every: int = 16
+    occupancy_start: int = 64
+    background: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    holdout_every: int = 8
+    field_margin: float = 0.05
+    seed: int = 0
+    checkpoint_every: int = 1000
+
+
+DEFAULT_GRID = hashgrid.HashGridConfig.from_finest(
+    n_levels=16, n_features=2, log2_table_size=16, base_resolution=16, finest_resolution=1024
+)
+DEFAULT_RENDER = render.RenderConfig()
+DEFAULT_OCCUPANCY = occupancy.OccupancyConfig()
+
+
+class TrainState(NamedTuple):
+    step: jax.Array
+    params: field_lib.Params
+    opt_state: Any
+
+
+def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
+    schedule = optax.exponential_decay(
+        config.lr, max(config.steps, 1), config.lr_final / config.lr
+    )
+    decay_mask = {"hash": False, "density": True, "colour": True}
+    return optax.chain(
+        optax.add_decayed_weights(
+            config.mlp_weight_decay,
+            mask=lambda p: {k: jax.tree_util.tree_map(lambda _: decay_mask[k], v) for k, v in p.items()},
+        ),
+        optax.scale_by_adam(config.adam_b1, config.adam_b2, config.adam_eps),
+        optax.scale_by_learning_rate(schedule),
+    )
+
+
+def init_state(key, field_config: field_lib.FieldConfig, config: TrainConfig) -> TrainState:
+    params = field_lib.init_field(key, field_config)
+    return TrainState(jnp.zeros((), jnp.int32), params, make_optimizer(config).init(params))
+
+
+def _ray_samples(key, grid, batch, render_config: render.RenderConfig, randomized: bool):
+    o, d = batch["origins"], batch["directions"]
+    t_near, t_far = render.ray_box(o, d, grid.bbox_min, grid.bbox_max, render_config.near)
+    if render_config.skip_empty:
+        return render.occupied_samples(key, grid, o, d, t_near, t_far, render_config, randomized)
+    return render.stratified_samples(key, t_near, t_far, render_config.n_samples, randomized)
+
+
+def _loss(params, grid, batch, key, field_config, render_config, depth_weight):
+    samples = _ray_samples(key, grid, batch, render_config, randomized=True)
+    out = render.render_rays(
+        params, field_config, samples, batch["origins"], batch["directions"], batch["background"]
+    )
+    mse = jnp.mean((out["rgb"] - batch["rgb"]) ** 2)
+    loss = mse
+    stats = {"mse": mse, "samples": jnp.sum(samples.valid)}
+    if "depth" in batch:
+        known = batch["depth"] > 0
+        err = jnp.abs(out["depth"] - batch["depth"]) * field_config.frame.scale
+        depth_l1 = jnp.sum(jnp.where(known, err, 0.0)) / jnp.maximum(jnp.sum(known), 1)
+        loss = loss + depth_weight * depth_l1
+        stats["depth_l1"] = depth_l1
+    stats["loss"] = loss
+    return loss, stats
+
+
+@functools.partial(
+    jax.jit, static_argnames=("field_config", "render_config", "config"), donate_argnums=(0,)
+)
+def train_step(state: TrainState, grid, batch, key, *, field_config, render_config, config):
+    """One Adam step on a batch of rays.
+
+    Args:
+      state: the train state (donated).
+      grid: the occupancy grid.
+      batch: origins, directions (R, 3) world; rgb (R, 3) target; background (R, 3);
+        optionally depth (R,) metres along the unit ray (0 = unknown).
+      key: PRNG key for the sample jitter.
+
+    Returns:
+      (new state, stats dict of scalars: loss, mse, samples (evaluated, valid), ...).
+    """
+    grad_fn = jax.grad(_loss, has_aux=True)
+    grads, stats = grad_fn(
+        state.params, grid, batch, key, field_config, render_config, config.depth_weight
+    )
+    updates, opt_state = make_optimizer(config).update(grads, state.opt_state, state.params)
+    params = optax.apply_updates(state.params, updates)
+    return TrainState(state.step + 1, params, opt_state), stats
+
+
+update_occupancy = jax.jit(
+    occupancy.update, static_argnames=("field_config", "config"), donate_argnums=(1,)
+)
+
+
+@functools.partial(jax.jit, static_argnames=("field_config", "render_config"))
+def render_batch(params, grid, batch, *, field_config, render_config):
+    """Deterministic rendering of a batch of rays: rgb (R, 3), depth (R,), opacity (R,)."""
+    samples = _ray_samples(jax.random.PRNGKey(0), grid, batch, render_config, randomized=False)
+    out = render.render_rays(
+        params, field_config, samples, batch["origins"], batch["directions"], batch["background"]
+    )
+    return {k: out[k] for k in ("rgb", "depth", "opacity")}
+
+
+def render_image(
+    params, grid, cameras: rays.Cameras, index: int, field_config, render_config,
+    background=(0.0, 0.0, 0.0), chunk: int = 8192,
+):
+    """Renders camera ``index``: rgb (H, W, 3) float32 and depth (H, W) metres."""
+    o, d = rays.camera_rays(cameras, index)
+    h, w = o.shape[:2]
+    o, d = o.reshape(-1, 3), d.reshape(-1, 3)
+    n = o.shape[0]
+    pad = (-n) % chunk
+    o = np.concatenate([o, np.zeros((pad, 3), np.float32)])
+    d = np.concatenate([d, np.tile(np.float32([[0, 0, 1]]), (pad, 1))])
+    bg = np.broadcast_to(np.float32(background), (chunk, 3))
+    rgb, depth = [], []
+    for s in range(0, n + pad, chunk):
+        batch = {"origins": o[s : s + chunk], "directions": d[s : s + chunk], "background": bg}
+        out = render_batch(
+            params, grid, batch, field_config=field_config, render_config=render_config
+        )
+        rgb.append(np.asarray(out["rgb"]))
+        depth.append(np.asarray(out["depth"]))
+    rgb = np.concatenate(rgb)[:n].reshape(h, w, 3)
+    depth = np.concatenate(depth)[:n].reshape(h, w)
+    return rgb, depth
+
+
+def psnr(mse: float) -> float:
+    return float(-10.0 * math.log10(max(mse, 1e-10)))
+
+
+class _RayPool:
+    """All training pixels as flat host arrays, and seeded batch drawing."""
+
+    def __init__(self, posed: rays.PosedImages, background, seed: int):
+        o, d = rays.camera_rays(posed.cameras)
+        self.origins = o.reshape(-1, 3)
+        self.directions = d.reshape(-1, 3)
+        self.rgb = posed.rgb.reshape(-1, 3)
+        self.alpha = None if posed.alpha is None else posed.alpha.reshape(-1)
+        self.depth = None if posed.depth is None else posed.depth.reshape(-1)
+        self.background = np.float32(background)
+        self.rng = np.random.default_rng(seed)
+
+    def __len__(self):
+        return len(self.origins)
+
+    def batch(self, n: int) -> dict:
+        idx = self.rng.integers(0, len(self), n)
+        rgb = self.rgb[idx]
+        if self.alpha is not None:
+            bg = self.rng.uniform(size=(n, 3)).astype(np.float32)
+            a = self.alpha[idx, None]
+            rgb = rgb * a + bg * (1.0 - a)
+        else:
+            bg = np.broadcast_to(self.background, (n, 3))
+        out = {
+            "origins": self.origins[idx],
+            "directions": self.directions[idx],
+            "rgb": rgb.astype(np.float32),
+            "background": np.ascontiguousarray(bg, np.float32),
+        }
+        if self.depth is not None:
+            out["depth"] = self.depth[idx]
+        return out
+
+
+def _target_image(posed: rays.PosedImages, i: int, background) -> np.ndarray:
+    rgb = posed.rgb[i]
+    if posed.alpha is not None:
+        a = posed.alpha[i][..., None]
+        rgb = rgb * a + np.float32(background) * (1.0 - a)
+    return rgb
+
+
+def evaluate_views(params, grid, posed: rays.PosedImages, field_config, render_config, background):
+    """PSNR (dB) of each view of ``posed`` rendered deterministically, and the renders."""
+    values, images = [], []
+    for i in range(len(posed.cameras)):
+        rgb, _ = render_image(params, grid, posed.cameras, i, field_config, render_config, background)
+        target = _target_image(posed, i, background)
+        values.append(psnr(float(np.mean((np.clip(rgb, 0, 1) - target) ** 2))))
+        images.append(rgb)
+    return values, images
+
+
+def default_field_config(bbox_min, bbox_max, margin: float, grid=DEFAULT_GRID) -> field_lib.FieldConfig:
+    return field_lib.FieldConfig(grid=grid, frame=field_lib.FieldFrame.enclosing(bbox_min, bbox_max, margin))
+
+
+# ----------------------------------------------------------------------------- run folders
+
+
+def _write_json_atomic(path: str, obj) -> None:
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=2)
+    os.replace(tmp, path)
+
+
+def _checkpointer(run_dir: str):
+    import orbax.checkpoint as ocp
+
+    options = ocp.CheckpointManagerOptions(max_to_keep=2, enable_async_checkpointing=False)
+    return ocp.CheckpointManager(os.path.abspath(os.path.join(run_dir, CHECKPOINT_DIR)), options=options)
+
+
+def save_checkpoint(run_dir: str, state: TrainState, grid: occupancy.OccupancyGrid) -> None:
+    import orbax.checkpoint as ocp
+
+    tree = {"step": state.step, "params": state.params, "opt_state": state.opt_state, "grid": grid._asdict()}
+    with _checkpointer(run_dir) as manager:
+        manager.save(int(state.step), args=ocp.args.StandardSave(tree), force=True)
+        manager.wait_until_finished()
+
+
+@dataclasses.dataclass
+class Run:
+    """A trained field loaded from a run folder."""
+
+    field_config: field_lib.FieldConfig
+    render_config: render.RenderConfig
+    train_config: TrainConfig
+    params: field_lib.Params
+    grid: occupancy.OccupancyGrid
+    train_cameras: rays.Cameras
+    test_cameras: rays.Cameras
+    bbox_min: np.ndarray
+    bbox_max: np.ndarray
+    step: int
+
+
+def _configs_from_json(cfg: dict):
+    field_config = field_lib.FieldConfig.from_dict(cfg["field"])
+    render_config = render.RenderConfig(**cfg["render"])
+    occ = occupancy.OccupancyConfig(**cfg["occupancy"])
+    t = dict(cfg["train"])
+    t["background"] = tuple(t["background"])
+    return field_config, render_config, occ, TrainConfig(**t)
+
+
+def load_run(run_dir: str) -> Run:
+    """Loads the latest checkpoint of a run folder (ValueError if there is none)."""
+    import orbax.checkpoint as ocp
+
+    config_path = os.path.join(run_dir, CONFIG_FILE)
+    if not os.path.isfile(config_path):
+        raise ValueError(f"{run_dir}: not a run folder (no {CONFIG_FILE})")
+    with open(config_path) as f:
+        cfg = json.load(f)
+    field_config, render_config, occ_config, train_config = _configs_from_json(cfg)
+    with open(os.path.join(run_dir, CAMERAS_FILE)) as f:
+        cams = json.load(f)
+    lo, hi = np.asarray(cfg["scene"]["bbox_min"]), np.asarray(cfg["scene"]["bbox_max"])
+    abstract_state = jax.eval_shape(
+        lambda: init_state(jax.random.PRNGKey(0), field_config, train_config)
+    )
+    abstract_grid = jax.eval_shape(lambda: occupancy.init_grid(occ_config, lo, hi))
+    target = {
+        "step": abstract_state.step,
+        "params": abstract_state.params,
+        "opt_state": abstract_state.opt_state,
+        "grid": abstract_grid._asdict(),
+    }
+    with _checkpointer(run_dir) as manager:
+        step = manager.latest_step()
+        if step is None:
+            raise ValueError(f"{run_dir}: no checkpoint in {CHECKPOINT_DIR}/")
+        tree = manager.restore(step, args=ocp.args.StandardRestore(target))
+    return Run(
+        field_config, render_config, train_config, tree["params"],
+        occupancy.OccupancyGrid(**tree["grid"]),
+        rays.Cameras.from_dict(cams["train"]), rays.Cameras.from_dict(cams["test"]),
+        lo, hi, int(step),
+    )
+
+
+# ----------------------------------------------------------------------------- the loop
+
+
+def fit(
+    scene_dir: str,
+    run_dir: str,
+    config: TrainConfig = TrainConfig(),
+    grid_config: hashgrid.HashGridConfig = DEFAULT_GRID,
+    render_config: render.RenderConfig = DEFAULT_RENDER,
+    occupancy_config: occupancy.OccupancyConfig = DEFAULT_OCCUPANCY,
+    eval_render_config: Optional[render.RenderConfig] = None,
+    progress: bool = True,
+    scene: Optional[rays.Scene] = None,
+) -> dict:
+    """Fits a field to a scene folder and writes a run folder.
+
+    Returns:
+      the metrics dict also written to RUN_DIR/metrics.json: psnr_test (mean over held-out
+      views, dB), psnr_test_views, eval_split ("test", or "train" when nothing is held
+      out), steps, train_seconds, rays_per_second, occupied_fraction, bbox_source.
+    """
+    from tqdm import tqdm
+
+    if scene is None:
+        scene = rays.read_scene(scene_dir, holdout_every=config.holdout_every)
+    os.makedirs(run_dir, exist_ok=True)
+    field_config = default_field_config(scene.bbox_min, scene.bbox_max, config.field_margin, grid_config)
+    eval_render_config = eval_render_config or render_config
+    cfg = {
+        "field": field_config.to_dict(),
+        "render": dataclasses.asdict(eval_render_config),
+        "train_render": dataclasses.asdict(render_config),
+        "occupancy": dataclasses.asdict(occupancy_config),
+        "train": dataclasses.asdict(config),
+        "scene": {
+            "data": os.path.abspath(scene_dir),
+            "json": scene.path,
+            "bbox_min": scene.bbox_min.tolist(),
+            "bbox_max": scene.bbox_max.tolist(),
+            "bbox_source": scene.bbox_source,
+        },
+    }
+    _write_json_atomic(os.path.join(run_dir, CONFIG_FILE), cfg)
+    _write_json_atomic(
+        os.path.join(run_dir, CAMERAS_FILE),
+        {
+            "train": scene.train.cameras.to_dict(),
+            "test": scene.test.cameras.to_dict(),
+            "all": scene.all_cameras.to_dict(),
+            "test_indices": [int(i) for i in scene.test_indices],
+            "data_dir": os.path.dirname(os.path.abspath(scene.path)),
+        },
+    )
+
+    key = jax.random.PRNGKey(config.seed)
+    key, k_init = jax.random.split(key)
+    state = init_state(k_init, field_config, config)
+    grid = occupancy.init_grid(occupancy_config, scene.bbox_min, scene.bbox_max)
+    pool = _RayPool(scene.train, config.background, config.seed)
+
+    bar = tqdm(range(config.steps), desc="nerf fit", disable=not progress, dynamic_ncols=True)
+    start = time.perf_counter()
+    stats = {}
+    for step in bar:
+        key, k_step, k_occ = jax.random.split(key, 3)
+        if step >= config.occupancy_start and step % config.occupancy_every == 0:
+            grid = update_occupancy(k_occ, grid, state.params, field_config=field_config, config=occupancy_config)
+        batch = pool.batch(config.batch_rays)
+        state, stats = train_step(
+            state, grid, batch, k_step,
+            field_config=field_config, render_config=render_config, config=config,
+        )
+        if step % 10 == 0 or step == config.steps - 1:
+            mse = float(stats["mse"])
+            bar.set_postfix(loss=f"{float(stats['loss']):.4f}", psnr=f"{psnr(mse):.2f}",
+                            occ=f"{float(occupancy.occupied_fraction(grid)):.3f}")
+        if config.checkpoint_every and (step + 1) % config.checkpoint_every == 0 and step + 1 < config.steps:
+            save_checkpoint(run_dir, state, grid)
+    jax.block_until_ready(state.params)
+    train_seconds = time.perf_counter() - start
+    save_checkpoint(run_dir, state, grid)
+
+    held_out = scene.test if len(scene.test.cameras) else scene.train
+    values, _ = evaluate_views(
+        state.params, grid, held_out, field_config, eval_render_config, config.background
+    )
+    metrics = {
+        "psnr_test": float(np.mean(values)),
+        "psnr_test_views": values,
+        "eval_split": "test" if len(scene.test.cameras) else "train",
+        "n_train_views": len(scene.train.cameras),
+        "n_test_views": len(scene.test.cameras),
+        "psnr_train_batch_last": psnr(float(stats["mse"])) if stats else None,
+        "steps": config.steps,
+        "train_seconds": train_seconds,
+        "rays_per_second": config.steps * config.batch_rays / max(train_seconds, 1e-9),
+        "occupied_fraction": float(occupancy.occupied_fraction(grid)),
+        "bbox_source": scene.bbox_source,
+    }
+    _write_json_atomic(os.path.join(run_dir, METRICS_FILE), metrics)
+    return metrics
