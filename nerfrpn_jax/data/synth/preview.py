@@ -27,7 +27,8 @@ def overview_camera(scene) -> np.ndarray:
 
 
 def top_down_density(scene) -> np.ndarray:
-    """(W, L) mean alpha over the voxel layers strictly between floor and ceiling."""
+    """(W, L) mean alpha over the voxel layers strictly between floor and ceiling (so the
+    image shows furniture, not the floor slab)."""
     alpha = scene.alpha
     frame = scene.frame
     z = frame.bbox_min[2] + (np.arange(frame.resolution[2]) + 0.5) * frame.voxel_size[2]
@@ -43,6 +44,7 @@ def write_preview(scene, path: str, rendered: np.ndarray | None = None, size: in
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.colors import PowerNorm
     from matplotlib.patches import Polygon
 
     if rendered is None:
@@ -53,7 +55,8 @@ def write_preview(scene, path: str, rendered: np.ndarray | None = None, size: in
     fig, axes = plt.subplots(1, 2, figsize=(12, 5.2), gridspec_kw={"width_ratios": [1, 1.2]})
     ax = axes[0]
     res = scene.frame.resolution
-    ax.imshow(density.T, origin="lower", cmap="magma", extent=(0, res[0], 0, res[1]), vmin=0, vmax=max(0.5, density.max()))
+    norm = PowerNorm(0.5, vmin=0.0, vmax=max(0.5, float(density.max())))  # lifts low furniture
+    ax.imshow(density.T, origin="lower", cmap="magma", extent=(0, res[0], 0, res[1]), norm=norm)
     colours = plt.get_cmap("tab20")
     for k, (c, cat) in enumerate(zip(corners, scene.categories)):
         ax.add_patch(Polygon(c, closed=True, fill=False, edgecolor=colours(k % 20), linewidth=1.6))

@@ -22,7 +22,7 @@ from nerfrpn_jax.data.synth.mesh import RoomMesh
 from nerfrpn_jax.data.synth.textures import albedo
 
 BACKGROUND_RGB = np.array([0.86, 0.9, 0.95], np.float32)
-AMBIENT, AMBIENT_UP = 0.32, 0.1
+AMBIENT, AMBIENT_UP = 0.38, 0.06
 SUN_DIRECTION = np.array([0.45, -0.3, 0.84]) / np.linalg.norm([0.45, -0.3, 0.84])  # towards the light
 SUN_STRENGTH = 0.22
 LAMP_STRENGTH = 0.75

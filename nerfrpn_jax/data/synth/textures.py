@@ -64,8 +64,15 @@ def _hash01(ix: np.ndarray, iy: np.ndarray, iz: np.ndarray, seed: np.ndarray) ->
     return (h >> np.uint32(8)).astype(np.float32) * np.float32(1.0 / (1 << 24))
 
 
+_NOISE_PERIOD = 32  # lattice cells before the noise repeats (a power of two)
+_NOISE_TABLE = np.random.default_rng(0x7E87).random(_NOISE_PERIOD**3).astype(np.float32)
+
+
 def value_noise(points: np.ndarray, seed: np.ndarray) -> np.ndarray:
     """Smooth 3D value noise in [0, 1] at unit feature size.
+
+    Lattice values come from a fixed random table (period `_NOISE_PERIOD` cells, far larger
+    than any part's pattern) shifted per seed, interpolated with smoothstep weights.
 
     Args:
       points: (N, 3) coordinates in noise cells.
@@ -75,17 +82,26 @@ def value_noise(points: np.ndarray, seed: np.ndarray) -> np.ndarray:
     """
     base = np.floor(points)
     frac = (points - base).astype(np.float32)
-    base = base.astype(np.int64)
     t = frac * frac * (3.0 - 2.0 * frac)  # smoothstep weights, (N, 3)
-    out = np.zeros(len(points), np.float32)
-    for dx in (0, 1):
-        wx = t[:, 0] if dx else 1.0 - t[:, 0]
-        for dy in (0, 1):
-            wy = t[:, 1] if dy else 1.0 - t[:, 1]
-            for dz in (0, 1):
-                wz = t[:, 2] if dz else 1.0 - t[:, 2]
-                out += wx * wy * wz * _hash01(base[:, 0] + dx, base[:, 1] + dy, base[:, 2] + dz, seed)
-    return out
+    m = _NOISE_PERIOD - 1
+    cell = base.astype(np.int64) + np.asarray(seed, np.int64)[:, None] * np.array([7, 13, 29])
+    x0, y0, z0 = cell[:, 0] & m, (cell[:, 1] & m) * _NOISE_PERIOD, (cell[:, 2] & m) * _NOISE_PERIOD**2
+    x1 = (cell[:, 0] + 1) & m
+    y1 = ((cell[:, 1] + 1) & m) * _NOISE_PERIOD
+    z1 = ((cell[:, 2] + 1) & m) * _NOISE_PERIOD**2
+    tx, ty, tz = t[:, 0], t[:, 1], t[:, 2]
+    table = _NOISE_TABLE
+
+    def lerp_x(y, z):
+        a = table[x0 + y + z]
+        return a + tx * (table[x1 + y + z] - a)
+
+    def lerp_xy(z):
+        a = lerp_x(y0, z)
+        return a + ty * (lerp_x(y1, z) - a)
+
+    lower = lerp_xy(z0)
+    return lower + tz * (lerp_xy(z1) - lower)
 
 
 def _fbm(points: np.ndarray, seed: np.ndarray) -> np.ndarray:

@@ -62,7 +62,7 @@ def _write_png(path: Path, array: np.ndarray) -> None:
     from PIL import Image
 
     tmp = path.with_name(f".{path.name}.tmp")
-    Image.fromarray(array).save(tmp, format="PNG")
+    Image.fromarray(array).save(tmp, format="PNG", compress_level=1)  # fast; sizes stay small
     os.replace(tmp, path)
 
 
