@@ -166,7 +166,7 @@ def test_footprint_overlap_matches_shapely(offset, sizes, yaw_a, yaw_b):
         assert not footprints_overlap(a, b)
     # Corners are those of the rotated rectangle.
     ref = shapely.affinity.rotate(shapely.geometry.box(-sizes[0], -sizes[1], sizes[0], sizes[1]), yaw_a, use_radians=True)
-    assert pa.symmetric_difference(ref).area < 1e-9
+    assert pa.hausdorff_distance(ref) < 1e-9
 
 
 def test_touching_footprints_do_not_overlap():
