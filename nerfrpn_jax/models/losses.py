@@ -1,0 +1,141 @@
+"""RPN losses: elementwise terms and the anchor / FCOS objectives (paper eq. 3 and 6).
+
+Anchor RPN (`anchor_loss`): ``L = L_obj + reg_weight * L_reg`` (reg_weight 5.0). ``L_obj`` is
+the binary cross entropy averaged over the sampled anchors of the whole batch; ``L_reg`` sums
+over sampled positives and divides by the number of sampled anchors (torchvision's RPN
+normalisation), with either smooth L1 (beta 1/9) on the 8 deltas or an IoU-type loss on the
+decoded boxes (``reg_loss`` in ``"smooth_l1", "iou", "linear_iou", "giou", "diou"``).
+
+FCOS RPN (`fcos_loss`): ``L = L_cls + reg_weight * L_reg + L_ctr`` (reg_weight 1.0). ``L_cls``:
+sigmoid focal loss (alpha 0.25, gamma 2) summed over valid locations / max(num_pos, 1);
+``L_reg``: IoU-type loss on boxes decoded from the 8 outputs, weighted by the centerness target
+and divided by its sum; ``L_ctr``: centerness BCE summed over positives / max(num_pos, 1).
+Counts are taken over the whole batch, as the reference concatenates its images. As in the
+reference, the FCOS boxes are decoded about the origin in units of the level stride (both
+prediction and target), so the ``+1`` smoothing of the IoU loss acts on stride-unit volumes.
+
+IoU-type losses: ``"iou"`` = ``-log((I + 1) / (U + 1))`` (UnitBox with the reference's +1),
+``"linear_iou"`` = ``1 - IoU``, ``"giou"`` = ``1 - GIoU``, ``"diou"`` = ``1 - DIoU``, all on
+rotated 3D boxes (`nerfrpn_jax.boxes`). Terms at masked-out entries are computed on harmless
+stand-in boxes so that every loss and gradient is finite, including with no GT box at all.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from nerfrpn_jax.boxes import rotated_diou_3d, rotated_giou_3d, rotated_overlap_3d
+from nerfrpn_jax.models import box_coder, fcos_head
+
+IOU_LOSSES = ("iou", "linear_iou", "giou", "diou")
+ANCHOR_REG_LOSSES = ("smooth_l1",) + IOU_LOSSES
+
+
+def _safe_div(num, den):
+    ok = den > 0
+    return jnp.where(ok, num / jnp.where(ok, den, 1.0), 0.0)
+
+
+def sigmoid_bce(logits, targets):
+    """Elementwise binary cross entropy with logits, numerically stable. Same shapes."""
+    return jnp.maximum(logits, 0.0) - logits * targets + jnp.log1p(jnp.exp(-jnp.abs(logits)))
+
+
+def sigmoid_focal_loss(logits, targets, alpha: float = 0.25, gamma: float = 2.0):
+    """Elementwise focal loss (Lin et al. 2017), torchvision's ``sigmoid_focal_loss`` formula:
+    ``a_t (1 - p_t)^gamma BCE`` with ``p_t = p y + (1 - p)(1 - y)``, ``a_t = a y + (1 - a)(1 - y)``
+    (``alpha < 0`` disables the weighting)."""
+    p = jax.nn.sigmoid(logits)
+    p_t = p * targets + (1.0 - p) * (1.0 - targets)
+    loss = sigmoid_bce(logits, targets) * (1.0 - p_t) ** gamma
+    if alpha >= 0:
+        loss = loss * (alpha * targets + (1.0 - alpha) * (1.0 - targets))
+    return loss
+
+
+def smooth_l1(diff, beta: float = 1.0 / 9.0):
+    """Elementwise smooth L1 (Huber / beta) of a difference: 0.5 x^2 / beta below beta."""
+    a = jnp.abs(diff)
+    return jnp.where(a < beta, 0.5 * a * a / beta, a - 0.5 * beta)
+
+
+def box_iou_loss(pred, target, kind: str = "iou"):
+    """Elementwise IoU-type loss of broadcastable (..., 7) yawed boxes -> (...) (module doc)."""
+    if kind == "iou" or kind == "linear_iou":
+        inter, union = rotated_overlap_3d(pred, target)
+        if kind == "iou":
+            return -jnp.log((inter + 1.0) / (union + 1.0))
+        return 1.0 - _safe_div(inter, union)
+    if kind == "giou":
+        return 1.0 - rotated_giou_3d(pred, target)
+    if kind == "diou":
+        return 1.0 - rotated_diou_3d(pred, target)
+    raise ValueError(f"box_iou_loss: kind must be one of {IOU_LOSSES}, found {kind!r}")
+
+
+def anchor_loss(logits, deltas, anchors, targets, *, reg_loss: str = "smooth_l1",
+                reg_weight: float = 5.0, smooth_l1_beta: float = 1.0 / 9.0):
+    """The anchor RPN objective.
+
+    Args:
+      logits: (B, N) objectness logits; deltas: (B, N, 8) (`anchor_head.flatten_outputs`).
+      anchors: (N, 6) anchors, voxels.
+      targets: `anchor_targets.anchor_targets` output ((B, S) arrays).
+      reg_loss: one of `ANCHOR_REG_LOSSES`.
+
+    Returns:
+      (total, {"objectness": L_obj, "box": L_reg}) scalars.
+    """
+    if reg_loss not in ANCHOR_REG_LOSSES:
+        raise ValueError(f"anchor_loss: reg_loss must be one of {ANCHOR_REG_LOSSES}, found {reg_loss!r}")
+    idx, valid, pos = targets["indices"], targets["valid"], targets["is_positive"]
+    num_sampled = jnp.maximum(jnp.sum(valid), 1).astype(jnp.float32)
+    s_logits = jnp.take_along_axis(logits, idx, axis=1)
+    s_deltas = jnp.take_along_axis(deltas, idx[..., None], axis=1)
+    obj = jnp.sum(jnp.where(valid, sigmoid_bce(s_logits, pos.astype(s_logits.dtype)), 0.0)) / num_sampled
+    if reg_loss == "smooth_l1":
+        per_anchor = jnp.sum(smooth_l1(s_deltas - targets["deltas"], smooth_l1_beta), axis=-1)
+    else:
+        pred_boxes = box_coder.decode_deltas(s_deltas, anchors[idx])
+        per_anchor = box_iou_loss(pred_boxes, targets["gt_boxes"], reg_loss)
+    box = jnp.sum(jnp.where(pos, per_anchor, 0.0)) / num_sampled
+    return obj + reg_weight * box, {"objectness": obj, "box": box}
+
+
+# Stand-in FCOS box output: an axis-aligned cube of side 1 stride about the location.
+_UNIT_BOX = np.array([0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5, -0.5], np.float32)
+
+
+def fcos_loss(cls_logits, box, centerness_logits, location_valid, targets, *,
+              reg_loss: str = "iou", reg_weight: float = 1.0, focal_alpha: float = 0.25,
+              focal_gamma: float = 2.0):
+    """The FCOS RPN objective.
+
+    Args:
+      cls_logits, centerness_logits: (B, N); box: (B, N, 8) (`fcos_head.flatten_outputs`).
+      location_valid: (B, N) bool, False on padding voxels (excluded from every term).
+      targets: `fcos_targets.fcos_targets` output.
+      reg_loss: one of `IOU_LOSSES`.
+
+    Returns:
+      (total, {"cls": L_cls, "box": L_reg, "centerness": L_ctr}) scalars.
+    """
+    if reg_loss not in IOU_LOSSES:
+        raise ValueError(f"fcos_loss: reg_loss must be one of {IOU_LOSSES}, found {reg_loss!r}")
+    pos = targets["labels"] & location_valid
+    num_pos = jnp.maximum(jnp.sum(pos), 1).astype(jnp.float32)
+    labels = pos.astype(cls_logits.dtype)
+    focal = sigmoid_focal_loss(cls_logits, labels, focal_alpha, focal_gamma)
+    cls = jnp.sum(jnp.where(location_valid, focal, 0.0)) / num_pos
+    ctr_target = jnp.where(pos, targets["centerness"], 0.0)
+    pred_box = jnp.where(pos[..., None], box, _UNIT_BOX)
+    target_box = jnp.where(pos[..., None], targets["box"], _UNIT_BOX)
+    origin = jnp.zeros(box.shape[:-1] + (3,), box.dtype)
+    per_loc = box_iou_loss(fcos_head.decode_boxes(pred_box, origin, 1.0),
+                           fcos_head.decode_boxes(target_box, origin, 1.0), reg_loss)
+    reg = _safe_div(jnp.sum(ctr_target * per_loc), jnp.sum(ctr_target))
+    ctr_bce = sigmoid_bce(centerness_logits, ctr_target)
+    ctr = jnp.sum(jnp.where(pos, ctr_bce, 0.0)) / num_pos
+    return cls + reg_weight * reg + ctr, {"cls": cls, "box": reg, "centerness": ctr}

@@ -1,0 +1,215 @@
+"""RPN losses: elementwise terms against numpy formulas, the anchor and FCOS objectives,
+finiteness of values and gradients with padded voxels and with no GT box."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from nerfrpn_jax.models import anchor_targets as at
+from nerfrpn_jax.models import anchors as an
+from nerfrpn_jax.models import fcos_targets as ft
+from nerfrpn_jax.models import losses
+
+
+def _np_sigmoid(x):
+    return 1.0 / (1.0 + np.exp(-x))
+
+
+def test_focal_bce_smooth_l1_against_numpy():
+    rng = np.random.default_rng(0)
+    x = rng.normal(0, 4, 500)
+    y = (rng.uniform(size=500) < 0.3).astype(np.float64)
+    p = _np_sigmoid(x)
+    bce = -(y * np.log(p) + (1 - y) * np.log(1 - p))
+    p_t = np.where(y == 1, p, 1 - p)
+    a_t = np.where(y == 1, 0.25, 0.75)
+    focal = a_t * (1 - p_t) ** 2 * bce
+    fns = jax.jit(lambda x, y: (losses.sigmoid_bce(x, y), losses.sigmoid_focal_loss(x, y),
+                                losses.smooth_l1(x, 1 / 9)))
+    got = fns(x.astype(np.float32), y.astype(np.float32))
+    np.testing.assert_allclose(got[0], bce, rtol=2e-5, atol=1e-6)
+    np.testing.assert_allclose(got[1], focal, rtol=2e-5, atol=1e-7)
+    a = np.abs(x)
+    np.testing.assert_allclose(got[2], np.where(a < 1 / 9, 4.5 * a * a, a - 1 / 18), rtol=1e-5)
+    # Stable at extreme logits.
+    assert np.all(np.isfinite(np.asarray(losses.sigmoid_bce(jnp.array([-200.0, 200.0]), jnp.array([1.0, 0.0])))))
+
+
+def test_box_iou_losses():
+    a = np.array([[0, 0, 0, 2, 2, 2, 0.3], [0, 0, 0, 2, 2, 2, 0.0], [0, 0, 0, 2, 1, 1, 0.0]], np.float32)
+    b = np.array([[0, 0, 0, 2, 2, 2, 0.3], [10, 0, 0, 2, 2, 2, 0.0], [0.5, 0, 0, 1, 1, 1, 0.0]], np.float32)
+    got = jax.jit(lambda a, b: [losses.box_iou_loss(a, b, k) for k in losses.IOU_LOSSES])(a, b)
+    iou, lin, giou, diou = (np.asarray(g) for g in got)
+    np.testing.assert_allclose([iou[0], lin[0], giou[0], diou[0]], 0.0, atol=1e-5)
+    # Disjoint unit-8 cubes: I = 0, U = 16.
+    assert iou[1] == pytest.approx(math.log(17.0), rel=1e-5) and lin[1] == pytest.approx(1.0)
+    assert giou[1] == pytest.approx(1 + (48 - 16) / 48, rel=1e-4)  # enclosing 12 x 2 x 2
+    assert diou[1] == pytest.approx(1 + 100 / (144 + 4 + 4), rel=1e-4)
+    # Pair 3: [0, 1] x [-.5, .5]^2 inside [-1, 1] x [-.5, .5]^2: I = 1, U = 2.
+    assert iou[2] == pytest.approx(-math.log(2.0 / 3.0), rel=1e-5)
+    assert lin[2] == pytest.approx(0.5, rel=1e-5)
+    with pytest.raises(ValueError, match="kind must be one of"):
+        losses.box_iou_loss(a, b, "l1")
+
+
+# ----------------------------------------------------------------------------------------
+# Anchor objective
+
+SHAPES = [(4, 4, 2), (2, 2, 1), (1, 1, 1), (1, 1, 1)]
+STRIDES = (4, 8, 16, 32)
+
+
+def _gt_batch():
+    gt = np.array([
+        [[8.0, 6.0, 4.0, 8.0, 5.0, 6.0, 0.4], [3.0, 10.0, 4.0, 6.0, 4.0, 4.0, 0.0],
+         [0.0] * 7],
+        [[0.0] * 7] * 3,
+    ], np.float32)
+    mask = np.array([[True, True, False], [False, False, False]])
+    return gt, mask
+
+
+@pytest.fixture(scope="module")
+def anchor_case():
+    anchors = jnp.concatenate(an.pyramid_anchors(SHAPES))
+    n = anchors.shape[0]
+    valid = np.ones((2, n), bool)
+    valid[0, : 13 * 8] = False  # padded cells
+    gt, mask = _gt_batch()
+    targets = jax.jit(at.anchor_targets)(jax.random.key(0), anchors, valid, gt, mask)
+    return anchors, valid, gt, mask, targets
+
+
+def _perfect_anchor_outputs(anchors, targets, n):
+    deltas = jnp.zeros((2, n, 8))
+    idx = targets["indices"]
+    put = jax.vmap(lambda d, i, t, p: d.at[i].set(jnp.where(p[:, None], t, d[i])))
+    return put(deltas, idx, targets["deltas"], targets["is_positive"])
+
+
+def test_anchor_loss_values(anchor_case):
+    anchors, _, _, _, targets = anchor_case
+    n = anchors.shape[0]
+    rng = np.random.default_rng(1)
+    logits = jnp.asarray(rng.normal(size=(2, n)), jnp.float32)
+    deltas = _perfect_anchor_outputs(anchors, targets, n)
+    total, parts = jax.jit(losses.anchor_loss)(logits, deltas, anchors, targets)
+    valid, pos, idx = (np.asarray(targets[k]) for k in ("valid", "is_positive", "indices"))
+    x = np.take_along_axis(np.asarray(logits, np.float64), idx, 1)
+    p = _np_sigmoid(x)
+    bce = -(pos * np.log(p) + (1 - pos) * np.log(1 - p))
+    assert float(parts["objectness"]) == pytest.approx(bce[valid].mean(), rel=1e-5)
+    assert float(parts["box"]) == pytest.approx(0.0, abs=1e-6)
+    assert float(total) == pytest.approx(float(parts["objectness"]), rel=1e-6)
+    # An offset on the positives' dx: smooth L1 of 0.5 (linear branch) per positive / sampled.
+    shifted = deltas.at[..., 0].add(0.5)
+    _, parts = jax.jit(losses.anchor_loss)(logits, shifted, anchors, targets)
+    expected = pos.sum() * (0.5 - 1 / 18) / valid.sum()
+    assert float(parts["box"]) == pytest.approx(expected, rel=1e-5)
+    # The IoU-type switch on decoded boxes: perfect deltas give ~0.
+    _, parts = jax.jit(lambda *a: losses.anchor_loss(*a, reg_loss="giou"))(logits, deltas, anchors, targets)
+    assert float(parts["box"]) == pytest.approx(0.0, abs=1e-4)
+    with pytest.raises(ValueError, match="reg_loss must be one of"):
+        losses.anchor_loss(logits, deltas, anchors, targets, reg_loss="l2")
+
+
+def test_anchor_loss_gradients_finite_with_no_gt_and_padding(anchor_case):
+    anchors, valid, gt, mask, _ = anchor_case
+    n = anchors.shape[0]
+
+    def objective(outputs, valid, gt, mask):
+        targets = at.anchor_targets(jax.random.key(0), anchors, valid, gt, mask)
+        return losses.anchor_loss(outputs[0], outputs[1], anchors, targets)[0]
+
+    vg = jax.jit(jax.value_and_grad(objective))
+    outputs = (jnp.zeros((2, n)), jnp.full((2, n, 8), 0.1))
+    for m in (mask, np.zeros_like(mask)):
+        value, grads = vg(outputs, valid, gt, m)
+        assert np.isfinite(float(value)) and all(bool(jnp.isfinite(g).all()) for g in grads)
+        # Padded anchors receive no gradient.
+        assert float(jnp.abs(grads[0][0, : 13 * 8]).max()) == 0.0
+
+
+# ----------------------------------------------------------------------------------------
+# FCOS objective (one compiled value-and-grad shared by the tests below)
+
+FCOS_SHAPES = [(8, 8, 4), (4, 4, 2), (2, 2, 1), (1, 1, 1)]
+_LOCS, _STRIDES, _RANGES = ft.pyramid_locations(FCOS_SHAPES, STRIDES)
+_N = _LOCS.shape[0]
+
+
+def _fcos_objective(outputs, valid, gt, mask):
+    targets = ft.fcos_targets(_LOCS, _STRIDES, _RANGES, valid, gt, mask)
+    total, parts = losses.fcos_loss(*outputs, valid, targets)
+    return total, (parts, targets)
+
+
+_fcos_vg = jax.jit(jax.value_and_grad(_fcos_objective, has_aux=True))
+
+
+def _fcos_gt():
+    gt = np.array([
+        [[10.0, 12.0, 6.0, 10.0, 6.0, 6.0, 0.5], [20.0, 8.0, 5.0, 6.0, 6.0, 6.0, 0.0],
+         [14.0, 20.0, 8.0, 20.0, 12.0, 10.0, -0.3]],
+        [[12.0, 12.0, 6.0, 8.0, 8.0, 5.0, 1.0], [0.0] * 7, [0.0] * 7],
+    ], np.float32)
+    return gt, np.array([[True, True, True], [True, False, False]])
+
+
+def _fcos_outputs(rng):
+    return (jnp.asarray(rng.normal(-2, 1, (2, _N)), jnp.float32),
+            jnp.asarray(np.concatenate([rng.uniform(0, 3, (2, _N, 6)), rng.uniform(-0.5, 0.5, (2, _N, 2))],
+                                       -1), jnp.float32),
+            jnp.asarray(rng.normal(0, 1, (2, _N)), jnp.float32))
+
+
+def test_fcos_loss_values():
+    rng = np.random.default_rng(2)
+    gt, mask = _fcos_gt()
+    valid = np.ones((2, _N), bool)
+    outputs = _fcos_outputs(rng)
+    (total, (parts, targets)), _ = _fcos_vg(outputs, valid, gt, mask)
+    pos = np.asarray(targets["labels"])
+    assert pos.sum() > 5
+    x = np.asarray(outputs[0], np.float64)
+    p = _np_sigmoid(x)
+    focal = np.where(pos, 0.25 * (1 - p) ** 2 * -np.log(p), 0.75 * p**2 * -np.log(1 - p))
+    assert float(parts["cls"]) == pytest.approx(focal.sum() / pos.sum(), rel=1e-4)
+    c = np.asarray(targets["centerness"], np.float64)
+    pc = _np_sigmoid(np.asarray(outputs[2], np.float64))
+    bce = -(c * np.log(pc) + (1 - c) * np.log(1 - pc))
+    assert float(parts["centerness"]) == pytest.approx(bce[pos].sum() / pos.sum(), rel=1e-4)
+    assert float(total) == pytest.approx(float(parts["cls"] + parts["box"] + parts["centerness"]), rel=1e-6)
+    # Perfect box outputs: the regression term vanishes.
+    perfect = (outputs[0], jnp.where(pos[..., None], targets["box"], outputs[1]), outputs[2])
+    (_, (parts, _)), _ = _fcos_vg(perfect, valid, gt, mask)
+    assert float(parts["box"]) == pytest.approx(0.0, abs=1e-4)
+
+
+@pytest.mark.parametrize("case", ["padded_voxels", "no_gt"])
+def test_fcos_loss_gradients_finite(case):
+    rng = np.random.default_rng(3)
+    gt, mask = _fcos_gt()
+    valid = np.ones((2, _N), bool)
+    if case == "padded_voxels":
+        valid[:, np.asarray(_LOCS)[:, 0] > 14] = False
+    else:
+        mask[:] = False
+    outputs = _fcos_outputs(rng)
+    (total, (parts, targets)), grads = _fcos_vg(outputs, valid, gt, mask)
+    assert np.isfinite(float(total)) and all(bool(jnp.isfinite(g).all()) for g in grads)
+    if case == "no_gt":
+        assert not np.asarray(targets["labels"]).any() and float(parts["box"]) == 0.0
+    # Padded locations contribute nothing.
+    assert float(jnp.abs(grads[0][~valid]).max(initial=0.0)) == 0.0
+    assert float(jnp.abs(grads[1][~valid]).max(initial=0.0)) == 0.0
+
+
+def test_fcos_loss_rejects_unknown_kind():
+    with pytest.raises(ValueError, match="reg_loss must be one of"):
+        losses.fcos_loss(jnp.zeros((1, 2)), jnp.zeros((1, 2, 8)), jnp.zeros((1, 2)), jnp.ones((1, 2), bool),
+                         {"labels": jnp.zeros((1, 2), bool)}, reg_loss="smooth_l1")
+
