@@ -9,7 +9,8 @@ Measures, on the same machine in the same run:
   supersampling (4^3 inside tests per voxel over every part's block), with the mean
   absolute alpha difference between the two;
 * 150 views of 128 x 128 (trajectory + render + PNG/transforms.json writing), seconds per
-  room (wall clock, and process CPU time, which a loaded shared machine distorts less); baseline for the ray casting itself: trimesh's `RayMeshIntersector.intersects_first`
+  room (wall clock, and process CPU time, which a loaded shared machine distorts less);
+  baseline for the ray casting itself: trimesh's `RayMeshIntersector.intersects_first`
   against our direct embreex call on the same rays (Mrays/s).
 
 The machine is shared: figures from different runs can differ by 2x; compare within a run.
@@ -46,8 +47,10 @@ def supersampled_alpha(parts, frame, s: int = 4) -> np.ndarray:
     for p in range(len(parts)):
         if (i1[p] <= i0[p]).any():
             continue
-        axes = [origin[a] + (np.arange(i0[p, a], i1[p, a])[:, None] + sub[None]).reshape(-1) * v - parts.centre[p, a]
-                for a in range(3)]
+        axes = []
+        for a in range(3):
+            cells = np.arange(i0[p, a], i1[p, a])[:, None] + sub[None]  # sub-sample positions, voxels
+            axes.append(origin[a] + cells.reshape(-1) * v - parts.centre[p, a])
         dx, dy, dz = np.meshgrid(*axes, indexing="ij")
         c, sn = np.cos(parts.yaw[p]), np.sin(parts.yaw[p])
         lx, ly = c * dx + sn * dy, -sn * dx + c * dy
@@ -134,13 +137,19 @@ def bench_views(seeds, n_general: int, per_object: int, size: int) -> dict:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--quick", action="store_true", help="fewer rooms")
     parser.add_argument("--out", default="experiments/results/bench_synth.json")
     args = parser.parse_args()
     seeds = list(range(3 if args.quick else 8))
     results = {
-        "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "load_avg_1min": os.getloadavg()[0]},
+        "machine": {
+            "platform": platform.platform(),
+            "cpus": os.cpu_count(),
+            "load_avg_1min": os.getloadavg()[0],
+        },
         "grid_64": bench_grids(seeds, 64),
         "grid_160": bench_grids(seeds[:2 if args.quick else 4], 160),
         "views_128": bench_views(seeds[:2 if args.quick else 4], n_general=100, per_object=4, size=128),
@@ -161,7 +170,8 @@ def main() -> None:
         ("ray cast Mrays/s: embreex direct / trimesh wrapper",
          f'{v["cast_mrays_per_s_embreex_direct"]:.2f} / {v["cast_mrays_per_s_trimesh_wrapper"]:.2f}', ""),
     ]
-    print(f"| measure | value | note |  (load avg {results['machine']['load_avg_1min']:.1f} on {os.cpu_count()} CPUs)")
+    load = results["machine"]["load_avg_1min"]
+    print(f"| measure | value | note |  (load avg {load:.1f} on {os.cpu_count()} CPUs)")
     print("|---|---|---|")
     for name, value, note in rows:
         value = f"{value:.3f}" if isinstance(value, float) else value

@@ -14,7 +14,9 @@ import sys
 
 
 def register(subparsers) -> None:
-    parser = subparsers.add_parser("data", help="make or check datasets", description="Make or check datasets.")
+    parser = subparsers.add_parser(
+        "data", help="make or check datasets", description="Make or check datasets."
+    )
     sub = parser.add_subparsers(dest="data_command", metavar="SUBCOMMAND")
     sub.required = True
 
@@ -31,7 +33,9 @@ def register(subparsers) -> None:
     synth.add_argument("--out", required=True, help="output directory")
     synth.add_argument("--num-scenes", type=int, required=True, help="number of rooms")
     synth.add_argument("--seed", type=int, default=0, help="dataset seed (default 0)")
-    synth.add_argument("--max-res", type=int, default=64, help="voxels along each grid's longest side (default 64)")
+    synth.add_argument(
+        "--max-res", type=int, default=64, help="voxels along each grid's longest side (default 64)"
+    )
     synth.add_argument("--images", action="store_true", help="also render posed images for NeRF fitting")
     synth.add_argument("--preview", action="store_true", help="also write a preview PNG per scene")
     synth.add_argument(
@@ -40,12 +44,22 @@ def register(subparsers) -> None:
              "or name=value pairs such as 'blur=1.0,floaters=20,hollow=2,noise=0.03'",
     )
     synth.add_argument("--views-general", type=int, default=100, help="general views per room (default 100)")
-    synth.add_argument("--views-per-object", type=int, default=4, help="close-up views per object (default 4)")
-    synth.add_argument("--image-size", type=int, default=128, help="image width = height in pixels (default 128)")
-    synth.add_argument("--fov", type=float, default=70.0, help="horizontal field of view in degrees (default 70)")
-    synth.add_argument("--test-every", type=int, default=8, help="hold out every n-th general view (default 8; 0: none)")
+    synth.add_argument(
+        "--views-per-object", type=int, default=4, help="close-up views per object (default 4)"
+    )
+    synth.add_argument(
+        "--image-size", type=int, default=128, help="image width = height in pixels (default 128)"
+    )
+    synth.add_argument(
+        "--fov", type=float, default=70.0, help="horizontal field of view in degrees (default 70)"
+    )
+    synth.add_argument(
+        "--test-every", type=int, default=8, help="hold out every n-th general view (default 8; 0: none)"
+    )
     synth.add_argument("--no-depth", action="store_true", help="do not write depth PNGs")
-    synth.add_argument("--workers", type=int, default=1, help="worker processes (default 1; output is identical)")
+    synth.add_argument(
+        "--workers", type=int, default=1, help="worker processes (default 1; output is identical)"
+    )
     synth.add_argument("--quiet", action="store_true", help="no progress bar")
     synth.set_defaults(func=run_synth)
 
@@ -55,8 +69,14 @@ def register(subparsers) -> None:
         description="Load every scene of a split and check shapes, boxes and densities; exit 1 on bad data.",
     )
     validate.add_argument("--root", required=True, help="dataset directory (features/, obb/, ...)")
-    validate.add_argument("--split-file", required=True, help="split .npz (train_scenes, val_scenes, test_scenes)")
-    validate.add_argument("--density", default=None, help="density convention (alpha, ngp_exp, relu, sigma); default: as recorded")
+    validate.add_argument(
+        "--split-file", required=True, help="split .npz (train_scenes, val_scenes, test_scenes)"
+    )
+    validate.add_argument(
+        "--density",
+        default=None,
+        help="density convention (alpha, ngp_exp, relu, sigma); default: as recorded",
+    )
     validate.add_argument("--json", action="store_true", help="print the full summary as JSON")
     validate.add_argument("--quiet", action="store_true", help="no progress bar")
     validate.set_defaults(func=run_validate)
@@ -82,10 +102,11 @@ def run_synth(args: argparse.Namespace) -> int:
         return 2
     meta = generate_dataset(args.out, config, workers=args.workers, progress=not args.quiet)
     seconds = [s["grid_seconds"] for s in meta["scenes"]]
+    n = len(meta["scenes"])
     print(
-        f"wrote {len(meta['scenes'])} scenes ({meta['n_boxes']} boxes, "
-        f"{meta['n_boxes'] / len(meta['scenes']):.1f} per scene, {len(meta['category_counts'])} categories) to {args.out}; "
-        f"split {meta['split_sizes']}; median grid time {sorted(seconds)[len(seconds) // 2]:.2f} s"
+        f"wrote {n} scenes ({meta['n_boxes']} boxes, {meta['n_boxes'] / n:.1f} per scene, "
+        f"{len(meta['category_counts'])} categories) to {args.out}; split {meta['split_sizes']}; "
+        f"median grid time {sorted(seconds)[n // 2]:.2f} s"
     )
     return 0
 

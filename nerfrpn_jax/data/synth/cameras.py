@@ -42,7 +42,10 @@ class Intrinsics:
     def from_fov(width: int, height: int, fov_x_degrees: float) -> "Intrinsics":
         """Square pixels, principal point at the image centre, horizontal field of view."""
         if width < 1 or height < 1 or not 1.0 < fov_x_degrees < 179.0:
-            raise ValueError(f"Intrinsics: need width, height >= 1 and 1 < fov < 179 degrees, found {width}, {height}, {fov_x_degrees}")
+            raise ValueError(
+                "Intrinsics: need width, height >= 1 and 1 < fov < 179 degrees, "
+                f"found {width}, {height}, {fov_x_degrees}"
+            )
         fl = 0.5 * width / np.tan(0.5 * np.radians(fov_x_degrees))
         return Intrinsics(int(width), int(height), float(fl), float(fl), 0.5 * width, 0.5 * height)
 
@@ -137,7 +140,9 @@ def general_views(scene, rng: np.random.Generator, n: int, max_tries: int = 60) 
         look_at_object = rng.random(k) < 0.5
         yaw = rng.uniform(-np.pi, np.pi, k)
         pitch = rng.uniform(-0.55, 0.1, k)
-        targets = eyes + np.stack([np.cos(yaw) * np.cos(pitch), np.sin(yaw) * np.cos(pitch), np.sin(pitch)], 1)
+        targets = eyes + np.stack(
+            [np.cos(yaw) * np.cos(pitch), np.sin(yaw) * np.cos(pitch), np.sin(pitch)], 1
+        )
         obj_targets = centres[rng.integers(len(centres), size=k)] + rng.normal(0, 0.15, (k, 3))
         targets = np.where(look_at_object[:, None], obj_targets, targets)
         t, _ = _centre_distance(scene.mesh, eyes, targets)
@@ -147,7 +152,9 @@ def general_views(scene, rng: np.random.Generator, n: int, max_tries: int = 60) 
     return out
 
 
-def closeup_views(scene, rng: np.random.Generator, per_object: int, fov_x: float, max_tries: int = 40) -> list[tuple[np.ndarray, int]]:
+def closeup_views(
+    scene, rng: np.random.Generator, per_object: int, fov_x: float, max_tries: int = 40
+) -> list[tuple[np.ndarray, int]]:
     """``per_object`` views of each labelled object framing it from a free side (object index kept)."""
     out = []
     mesh = scene.mesh
@@ -164,7 +171,9 @@ def closeup_views(scene, rng: np.random.Generator, per_object: int, fov_x: float
             azim = front + rng.normal(0.0, 1.0, m)
             elev = rng.uniform(0.15, 0.7, m)
             dist = rng.uniform(0.8, 1.3, m) * max(dist_fit, 0.7)
-            eyes = centre + dist[:, None] * np.stack([np.cos(azim) * np.cos(elev), np.sin(azim) * np.cos(elev), np.sin(elev)], 1)
+            eyes = centre + dist[:, None] * np.stack(
+                [np.cos(azim) * np.cos(elev), np.sin(azim) * np.cos(elev), np.sin(elev)], 1
+            )
             eyes = eyes[_clear(scene, eyes)]
             if len(eyes) == 0:
                 continue

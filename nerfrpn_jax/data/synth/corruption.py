@@ -48,12 +48,15 @@ def parse_corruption(spec: str | dict | None) -> dict[str, float]:
             name, sep, value = token.partition("=")
             if not sep:
                 raise ValueError(
-                    f"corruption spec {spec!r}: expected name=value or a preset ({', '.join(PRESETS)}), found {token!r}"
+                    f"corruption spec {spec!r}: expected name=value or a preset "
+                    f"({', '.join(PRESETS)}), found {token!r}"
                 )
             try:
                 items[name.strip()] = float(value)
             except ValueError:
-                raise ValueError(f"corruption spec {spec!r}: value of {name!r} is not a number: {value!r}") from None
+                raise ValueError(
+                    f"corruption spec {spec!r}: value of {name!r} is not a number: {value!r}"
+                ) from None
     out = {}
     for name, value in items.items():
         if name not in CORRUPTIONS:

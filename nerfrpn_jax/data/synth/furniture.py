@@ -17,7 +17,14 @@ from typing import Callable, NamedTuple
 
 import numpy as np
 
-from nerfrpn_jax.data.synth.primitives import Part, box, box_from_bounds, cylinder, local_extents
+from nerfrpn_jax.data.synth.primitives import (
+    Part,
+    box,
+    box_from_bounds,
+    cylinder,
+    local_extents,
+    transform_parts,
+)
 from nerfrpn_jax.data.synth.textures import CHECKER, NOISE, PLAIN, STRIPES, WOOD, Material
 
 
@@ -46,7 +53,9 @@ class Furniture(NamedTuple):
 
 
 def _jitter(rng: np.random.Generator, rgb, amount: float = 0.06) -> tuple[float, float, float]:
-    c = np.clip(np.asarray(rgb) * (1.0 + rng.uniform(-amount, amount)) + rng.uniform(-amount, amount, 3) * 0.5, 0, 1)
+    c = np.clip(
+        np.asarray(rgb) * (1.0 + rng.uniform(-amount, amount)) + rng.uniform(-amount, amount, 3) * 0.5, 0, 1
+    )
     return tuple(float(x) for x in c)
 
 
@@ -156,7 +165,7 @@ def _finish(category: str, parts: list[Part], supports: list[Support]) -> Furnit
     """Re-centres parts and supports so the tight footprint is centred on the origin."""
     lo, hi = local_extents(parts)
     cx, cy = 0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1])
-    parts = [p._replace(centre=(p.centre[0] - cx, p.centre[1] - cy, p.centre[2])) for p in parts]
+    parts = transform_parts(parts, (-cx, -cy), 0.0)
     supports = [s._replace(x0=s.x0 - cx, x1=s.x1 - cx, y0=s.y0 - cy, y1=s.y1 - cy) for s in supports]
     return Furniture(category, parts, supports)
 
@@ -165,6 +174,7 @@ def _finish(category: str, parts: list[Part], supports: list[Support]) -> Furnit
 
 
 def bed(rng: np.random.Generator) -> Furniture:
+    """Frame on legs, headboard at the back (-y), mattress, duvet, pillows, maybe a footboard."""
     w = float(rng.choice([0.95, 1.25, 1.45, 1.65, 1.85]) + rng.uniform(-0.05, 0.05))
     d = float(rng.uniform(1.95, 2.15))
     frame_mat, sheet, duvet = board(rng, 1), _solid(_jitter(rng, (0.92, 0.92, 0.9), 0.04)), fabric(rng)
@@ -178,8 +188,9 @@ def bed(rng: np.random.Generator) -> Furniture:
         box_from_bounds((-0.5 * w, y_back + head_t, leg_h), (0.5 * w, 0.5 * d, leg_h + frame_h), frame_mat),
         box_from_bounds((-0.5 * w, y_back, 0.0), (0.5 * w, y_back + head_t, head_h), frame_mat),
     ]
-    parts += _legs(w, d - head_t, leg_h, 0.06, 0.03, frame_mat, rng.random() < 0.4)
-    parts = parts[:2] + [p._replace(centre=(p.centre[0], p.centre[1] + 0.5 * head_t, p.centre[2])) for p in parts[2:]]
+    parts += transform_parts(
+        _legs(w, d - head_t, leg_h, 0.06, 0.03, frame_mat, rng.random() < 0.4), (0.0, 0.5 * head_t), 0.0
+    )
     top = leg_h + frame_h
     m_lo = (-0.5 * w + 0.02, y_back + head_t + 0.01, top)
     m_hi = (0.5 * w - 0.02, 0.5 * d - 0.02, top + mattress_h)
@@ -187,18 +198,27 @@ def bed(rng: np.random.Generator) -> Furniture:
     # Duvet over the lower two thirds, slightly proud of the mattress.
     z_m = top + mattress_h
     duvet_y0 = y_back + head_t + 0.35 * (d - head_t)
-    parts.append(box_from_bounds((-0.5 * w + 0.01, duvet_y0, z_m), (0.5 * w - 0.01, 0.5 * d - 0.01, z_m + 0.05), duvet))
+    parts.append(
+        box_from_bounds((-0.5 * w + 0.01, duvet_y0, z_m), (0.5 * w - 0.01, 0.5 * d - 0.01, z_m + 0.05), duvet)
+    )
     n_pillows = 1 if w < 1.2 else 2
     pw = (w - 0.12) / n_pillows - 0.04
     for i in range(n_pillows):
         x0 = -0.5 * w + 0.06 + i * (pw + 0.04) + 0.02
-        parts.append(box_from_bounds((x0, y_back + head_t + 0.04, z_m), (x0 + pw, y_back + head_t + 0.42, z_m + 0.12), sheet))
+        parts.append(
+            box_from_bounds(
+                (x0, y_back + head_t + 0.04, z_m), (x0 + pw, y_back + head_t + 0.42, z_m + 0.12), sheet
+            ),
+        )
     if rng.random() < 0.3:  # footboard, in front of the frame
-        parts.append(box_from_bounds((-0.5 * w, 0.5 * d, 0.0), (0.5 * w, 0.5 * d + 0.04, top + 0.15), frame_mat))
+        parts.append(
+            box_from_bounds((-0.5 * w, 0.5 * d, 0.0), (0.5 * w, 0.5 * d + 0.04, top + 0.15), frame_mat)
+        )
     return _finish("bed", parts, [])
 
 
 def nightstand(rng: np.random.Generator) -> Furniture:
+    """Carcass with 1-2 drawers, optionally on legs; a top for a lamp or books."""
     w, d, h = float(rng.uniform(0.4, 0.6)), float(rng.uniform(0.35, 0.45)), float(rng.uniform(0.45, 0.62))
     body, handle = board(rng), metal(rng)
     leg_h = float(rng.uniform(0.0, 0.15))
@@ -209,27 +229,30 @@ def nightstand(rng: np.random.Generator) -> Furniture:
         leg_h = 0.0
     parts.append(box_from_bounds((-0.5 * w, -0.5 * d, leg_h), (0.5 * w, 0.5 * d - 0.015, h), body))
     n = int(rng.integers(1, 3))
-    parts += [p._replace(centre=(p.centre[0], p.centre[1] - 0.015, p.centre[2])) for p in
-              _drawer_fronts(w - 0.03, d, leg_h + 0.02, h - 0.03, n, body, handle)]
+    parts += transform_parts(
+        _drawer_fronts(w - 0.03, d, leg_h + 0.02, h - 0.03, n, body, handle), (0, -0.015), 0
+    )
     return _finish("nightstand", parts, [Support(-0.5 * w, 0.5 * w, -0.5 * d, 0.5 * d, h, 0.6)])
 
 
 def wardrobe(rng: np.random.Generator) -> Furniture:
+    """Tall carcass on a plinth with 2-4 doors and handles."""
     w, d, h = float(rng.uniform(0.9, 2.0)), float(rng.uniform(0.55, 0.62)), float(rng.uniform(1.9, 2.3))
-    body, door, handle = board(rng, 2), board(rng, 2) if rng.random() < 0.4 else None, metal(rng)
-    door = door or body
+    body = board(rng, 2)
+    door = board(rng, 2) if rng.random() < 0.4 else body
+    handle = metal(rng)
     plinth = 0.08
     parts = [
         box_from_bounds((-0.5 * w + 0.02, -0.5 * d, 0.0), (0.5 * w - 0.02, 0.5 * d - 0.05, plinth), body),
         box_from_bounds((-0.5 * w, -0.5 * d, plinth), (0.5 * w, 0.5 * d - 0.018, h), body),
     ]
     n_doors = int(np.clip(round(w / 0.5), 2, 4))
-    parts += [p._replace(centre=(p.centre[0], p.centre[1] - 0.018, p.centre[2])) for p in
-              _doors(w, d, plinth, h - 0.02, n_doors, door, handle)]
+    parts += transform_parts(_doors(w, d, plinth, h - 0.02, n_doors, door, handle), (0, -0.018), 0)
     return _finish("wardrobe", parts, [])
 
 
 def bookshelf(rng: np.random.Generator) -> Furniture:
+    """Open bookcase: sides, top, plinth, back panel and 2-6 shelves (books are clutter)."""
     w, d, h = float(rng.uniform(0.6, 1.2)), float(rng.uniform(0.26, 0.4)), float(rng.uniform(1.1, 2.1))
     mat = board(rng)
     t = float(rng.uniform(0.018, 0.03))
@@ -247,8 +270,12 @@ def bookshelf(rng: np.random.Generator) -> Furniture:
     for i in range(n_shelves):
         z = plinth + i * spacing
         if i > 0:
-            parts.append(box_from_bounds((-0.5 * w + t, -0.5 * d + 0.01, z - t), (0.5 * w - t, 0.5 * d, z), mat))
-        supports.append(Support(-0.5 * w + t, 0.5 * w - t, -0.5 * d + 0.01, 0.5 * d, z, spacing - t - 0.01, "shelf"))
+            parts.append(
+                box_from_bounds((-0.5 * w + t, -0.5 * d + 0.01, z - t), (0.5 * w - t, 0.5 * d, z), mat)
+            )
+        supports.append(
+            Support(-0.5 * w + t, 0.5 * w - t, -0.5 * d + 0.01, 0.5 * d, z, spacing - t - 0.01, "shelf")
+        )
     supports.append(Support(-0.5 * w, 0.5 * w, -0.5 * d, 0.5 * d, h, 0.4))
     return _finish("bookshelf", parts, supports)
 
@@ -256,8 +283,9 @@ def bookshelf(rng: np.random.Generator) -> Furniture:
 def cabinet(rng: np.random.Generator) -> Furniture:
     """Sideboard / dresser / chest of drawers."""
     w, d, h = float(rng.uniform(0.8, 1.8)), float(rng.uniform(0.4, 0.52)), float(rng.uniform(0.7, 1.1))
-    body, front, handle = board(rng), board(rng) if rng.random() < 0.35 else None, metal(rng)
-    front = front or body
+    body = board(rng)
+    front = board(rng) if rng.random() < 0.35 else body
+    handle = metal(rng)
     leg_h = float(rng.uniform(0.08, 0.2)) if rng.random() < 0.6 else 0.0
     parts = _legs(w, d, leg_h, 0.04, 0.03, body, rng.random() < 0.5) if leg_h else []
     parts.append(box_from_bounds((-0.5 * w, -0.5 * d, leg_h), (0.5 * w, 0.5 * d - 0.015, h), body))
@@ -266,34 +294,54 @@ def cabinet(rng: np.random.Generator) -> Furniture:
                                 columns=1 if w < 1.1 else 2)
     else:
         fronts = _doors(w - 0.02, d, leg_h + 0.02, h - 0.03, 2 if w < 1.2 else 3, front, handle)
-    parts += [p._replace(centre=(p.centre[0], p.centre[1] - 0.015, p.centre[2])) for p in fronts]
+    parts += transform_parts(fronts, (0, -0.015), 0)
     return _finish("cabinet", parts, [Support(-0.5 * w, 0.5 * w, -0.5 * d, 0.5 * d, h, 0.6)])
 
 
 def desk(rng: np.random.Generator) -> Furniture:
+    """Top on four legs, on two panels, or on a panel and a drawer pedestal."""
     w, d, h = float(rng.uniform(1.0, 1.6)), float(rng.uniform(0.55, 0.75)), float(rng.uniform(0.72, 0.77))
-    top_mat, leg_mat, handle = board(rng), metal(rng) if rng.random() < 0.5 else None, metal(rng)
-    leg_mat = leg_mat or top_mat
+    top_mat = board(rng)
+    leg_mat = metal(rng) if rng.random() < 0.5 else top_mat
+    handle = metal(rng)
     t = float(rng.uniform(0.025, 0.04))
     parts = [box_from_bounds((-0.5 * w, -0.5 * d, h - t), (0.5 * w, 0.5 * d, h), top_mat)]
     style = rng.integers(3)
     if style == 0:
         parts += _legs(w, d, h - t, 0.045, 0.03, leg_mat, rng.random() < 0.4)
     else:  # two side panels, or one panel plus a drawer pedestal
-        parts.append(box_from_bounds((-0.5 * w + 0.01, -0.5 * d + 0.02, 0), (-0.5 * w + 0.035, 0.5 * d - 0.02, h - t), leg_mat))
+        parts.append(
+            box_from_bounds(
+                (-0.5 * w + 0.01, -0.5 * d + 0.02, 0), (-0.5 * w + 0.035, 0.5 * d - 0.02, h - t), leg_mat
+            ),
+        )
         if style == 1:
-            parts.append(box_from_bounds((0.5 * w - 0.035, -0.5 * d + 0.02, 0), (0.5 * w - 0.01, 0.5 * d - 0.02, h - t), leg_mat))
+            parts.append(
+                box_from_bounds(
+                    (0.5 * w - 0.035, -0.5 * d + 0.02, 0), (0.5 * w - 0.01, 0.5 * d - 0.02, h - t), leg_mat
+                ),
+            )
         else:
             pw = float(rng.uniform(0.35, 0.45))
-            parts.append(box_from_bounds((0.5 * w - pw, -0.5 * d + 0.02, 0), (0.5 * w - 0.01, 0.5 * d - 0.035, h - t), top_mat))
+            parts.append(
+                box_from_bounds(
+                    (0.5 * w - pw, -0.5 * d + 0.02, 0), (0.5 * w - 0.01, 0.5 * d - 0.035, h - t), top_mat
+                ),
+            )
             drawers = _drawer_fronts(pw - 0.01, d - 0.07, 0.02, h - t - 0.01, 3, top_mat, handle)
-            parts += [p._replace(centre=(p.centre[0] + 0.5 * w - 0.5 * pw - 0.005, p.centre[1] - 0.015, p.centre[2]))
-                      for p in drawers]
-        parts.append(box_from_bounds((-0.5 * w + 0.035, -0.5 * d + 0.02, h - t - 0.3), (0.5 * w - 0.035, -0.5 * d + 0.04, h - t), leg_mat))
+            parts += transform_parts(drawers, (0.5 * w - 0.5 * pw - 0.005, -0.015), 0)
+        parts.append(
+            box_from_bounds(
+                (-0.5 * w + 0.035, -0.5 * d + 0.02, h - t - 0.3),
+                (0.5 * w - 0.035, -0.5 * d + 0.04, h - t),
+                leg_mat,
+            ),
+        )
     return _finish("desk", parts, [Support(-0.5 * w, 0.5 * w, -0.5 * d, 0.5 * d, h, 0.7)])
 
 
 def dining_table(rng: np.random.Generator) -> Furniture:
+    """Rectangular top on legs with aprons, or a round/oval top on a pedestal."""
     h = float(rng.uniform(0.72, 0.77))
     mat = wood(rng) if rng.random() < 0.75 else paint(rng)
     leg_mat = mat if rng.random() < 0.7 else metal(rng)
@@ -319,28 +367,36 @@ def dining_table(rng: np.random.Generator) -> Furniture:
 
 
 def coffee_table(rng: np.random.Generator) -> Furniture:
+    """Low rectangular table (maybe with a lower shelf) or a round one on three legs."""
     h = float(rng.uniform(0.35, 0.48))
-    mat, leg_mat = board(rng), metal(rng) if rng.random() < 0.4 else None
-    leg_mat = leg_mat or mat
+    mat = board(rng)
+    leg_mat = metal(rng) if rng.random() < 0.4 else mat
     t = float(rng.uniform(0.025, 0.05))
     if rng.random() < 0.3:
         dx = float(rng.uniform(0.6, 1.0))
         parts = [cylinder((0, 0, h - 0.5 * t), dx, t, mat)]
         for k in range(3):
             a = 2 * np.pi * k / 3 + 0.3
-            parts.append(cylinder((0.3 * dx * np.cos(a), 0.3 * dx * np.sin(a), 0.5 * (h - t)), 0.035, h - t, leg_mat))
+            parts.append(
+                cylinder((0.3 * dx * np.cos(a), 0.3 * dx * np.sin(a), 0.5 * (h - t)), 0.035, h - t, leg_mat)
+            )
         supports = [Support(-0.3 * dx, 0.3 * dx, -0.3 * dx, 0.3 * dx, h, 0.5)]
     else:
         w, d = float(rng.uniform(0.8, 1.3)), float(rng.uniform(0.5, 0.75))
         parts = [box_from_bounds((-0.5 * w, -0.5 * d, h - t), (0.5 * w, 0.5 * d, h), mat)]
         parts += _legs(w, d, h - t, 0.04, 0.03, leg_mat, rng.random() < 0.5)
         if rng.random() < 0.5:  # lower shelf between the legs
-            parts.append(box_from_bounds((-0.5 * w + 0.07, -0.5 * d + 0.07, 0.1), (0.5 * w - 0.07, 0.5 * d - 0.07, 0.12), mat))
+            parts.append(
+                box_from_bounds(
+                    (-0.5 * w + 0.07, -0.5 * d + 0.07, 0.1), (0.5 * w - 0.07, 0.5 * d - 0.07, 0.12), mat
+                ),
+            )
         supports = [Support(-0.45 * w, 0.45 * w, -0.4 * d, 0.4 * d, h, 0.5)]
     return _finish("coffee_table", parts, supports)
 
 
 def chair(rng: np.random.Generator) -> Furniture:
+    """Seat on four legs, back posts and a back panel at the rear (-y)."""
     w, d = float(rng.uniform(0.4, 0.5)), float(rng.uniform(0.42, 0.52))
     seat_h, h = float(rng.uniform(0.43, 0.48)), float(rng.uniform(0.8, 0.98))
     frame = wood(rng, 2) if rng.random() < 0.6 else metal(rng)
@@ -356,11 +412,18 @@ def chair(rng: np.random.Generator) -> Furniture:
         x = sx * (0.5 * w - 0.01 - 0.5 * leg)
         parts.append(box((x, y0 + 0.5 * leg, 0.5 * (seat_h + h)), (leg, leg, h - seat_h), frame))
     panel_z0 = seat_h + (h - seat_h) * float(rng.uniform(0.25, 0.55))
-    parts.append(box_from_bounds((-0.5 * w + 0.01 + leg, y0, panel_z0), (0.5 * w - 0.01 - leg, y0 + 0.025, h - 0.02), seat if rng.random() < 0.5 else frame))
+    parts.append(
+        box_from_bounds(
+            (-0.5 * w + 0.01 + leg, y0, panel_z0),
+            (0.5 * w - 0.01 - leg, y0 + 0.025, h - 0.02),
+            seat if rng.random() < 0.5 else frame,
+        ),
+    )
     return _finish("chair", parts, [])
 
 
 def armchair(rng: np.random.Generator) -> Furniture:
+    """Upholstered base, seat cushion, back and two arms on short legs."""
     w, d, h = float(rng.uniform(0.72, 0.95)), float(rng.uniform(0.72, 0.92)), float(rng.uniform(0.72, 0.98))
     cover, leg_mat = fabric(rng), wood(rng) if rng.random() < 0.6 else metal(rng)
     leg_h = float(rng.uniform(0.05, 0.15))
@@ -369,8 +432,18 @@ def armchair(rng: np.random.Generator) -> Furniture:
     back_t = float(rng.uniform(0.14, 0.22))
     z0 = leg_h
     parts = _legs(w, d, leg_h, 0.04, 0.04, leg_mat, rng.random() < 0.6)
-    parts.append(box_from_bounds((-0.5 * w + arm_w, -0.5 * d + back_t, z0), (0.5 * w - arm_w, 0.5 * d, z0 + base_h), cover))
-    parts.append(box_from_bounds((-0.5 * w + arm_w + 0.01, -0.5 * d + back_t + 0.01, z0 + base_h), (0.5 * w - arm_w - 0.01, 0.5 * d - 0.01, z0 + base_h + 0.12), cover))
+    parts.append(
+        box_from_bounds(
+            (-0.5 * w + arm_w, -0.5 * d + back_t, z0), (0.5 * w - arm_w, 0.5 * d, z0 + base_h), cover
+        ),
+    )
+    parts.append(
+        box_from_bounds(
+            (-0.5 * w + arm_w + 0.01, -0.5 * d + back_t + 0.01, z0 + base_h),
+            (0.5 * w - arm_w - 0.01, 0.5 * d - 0.01, z0 + base_h + 0.12),
+            cover,
+        ),
+    )
     parts.append(box_from_bounds((-0.5 * w, -0.5 * d, z0), (0.5 * w, -0.5 * d + back_t, h), cover))
     for sx in (-1, 1):
         x_lo, x_hi = (-0.5 * w, -0.5 * w + arm_w) if sx < 0 else (0.5 * w - arm_w, 0.5 * w)
@@ -379,6 +452,7 @@ def armchair(rng: np.random.Generator) -> Furniture:
 
 
 def sofa(rng: np.random.Generator) -> Furniture:
+    """Base, back and arms with 2-4 seat and back cushions, on short legs."""
     w, d, h = float(rng.uniform(1.5, 2.6)), float(rng.uniform(0.8, 1.0)), float(rng.uniform(0.72, 0.92))
     cover = fabric(rng)
     cushion = cover if rng.random() < 0.6 else fabric(rng)
@@ -389,8 +463,14 @@ def sofa(rng: np.random.Generator) -> Furniture:
     back_t = float(rng.uniform(0.16, 0.25))
     z0 = leg_h
     parts = _legs(w, d, leg_h, 0.045, 0.05, leg_mat, rng.random() < 0.5)
-    parts.append(box_from_bounds((-0.5 * w + arm_w, -0.5 * d, z0), (0.5 * w - arm_w, 0.5 * d, z0 + base_h), cover))
-    parts.append(box_from_bounds((-0.5 * w + arm_w, -0.5 * d, z0 + base_h), (0.5 * w - arm_w, -0.5 * d + back_t, h), cover))
+    parts.append(
+        box_from_bounds((-0.5 * w + arm_w, -0.5 * d, z0), (0.5 * w - arm_w, 0.5 * d, z0 + base_h), cover)
+    )
+    parts.append(
+        box_from_bounds(
+            (-0.5 * w + arm_w, -0.5 * d, z0 + base_h), (0.5 * w - arm_w, -0.5 * d + back_t, h), cover
+        ),
+    )
     for x_lo, x_hi in ((-0.5 * w, -0.5 * w + arm_w), (0.5 * w - arm_w, 0.5 * w)):
         parts.append(box_from_bounds((x_lo, -0.5 * d, z0), (x_hi, 0.5 * d, arm_h), cover))
     n = int(np.clip(round((w - 2 * arm_w) / 0.65), 2, 4))
@@ -398,15 +478,32 @@ def sofa(rng: np.random.Generator) -> Furniture:
     for i in range(n):  # seat and back cushions
         x_lo = -0.5 * w + arm_w + i * seat_w + 0.005
         x_hi = x_lo + seat_w - 0.01
-        parts.append(box_from_bounds((x_lo, -0.5 * d + back_t + 0.005, z0 + base_h), (x_hi, 0.5 * d - 0.01, z0 + base_h + 0.13), cushion))
-        parts.append(box_from_bounds((x_lo, -0.5 * d + back_t, z0 + base_h + 0.13), (x_hi, -0.5 * d + back_t + 0.14, h - 0.06), cushion))
+        parts.append(
+            box_from_bounds(
+                (x_lo, -0.5 * d + back_t + 0.005, z0 + base_h),
+                (x_hi, 0.5 * d - 0.01, z0 + base_h + 0.13),
+                cushion,
+            ),
+        )
+        parts.append(
+            box_from_bounds(
+                (x_lo, -0.5 * d + back_t, z0 + base_h + 0.13),
+                (x_hi, -0.5 * d + back_t + 0.14, h - 0.06),
+                cushion,
+            ),
+        )
     return _finish("sofa", parts, [])
 
 
 def floor_lamp(rng: np.random.Generator) -> Furniture:
+    """Disc base, thin pole and a tapered shade."""
     h = float(rng.uniform(1.4, 1.8))
     stand = metal(rng)
-    shade = _solid(_jitter(rng, (0.93, 0.88, 0.78) if rng.random() < 0.7 else _FABRICS[rng.integers(len(_FABRICS))], 0.04))
+    shade = _solid(
+        _jitter(
+            rng, (0.93, 0.88, 0.78) if rng.random() < 0.7 else _FABRICS[rng.integers(len(_FABRICS))], 0.04
+        ),
+    )
     base_d = float(rng.uniform(0.24, 0.36))
     shade_d = float(rng.uniform(0.32, 0.5))
     shade_h = float(rng.uniform(0.22, 0.34))
@@ -414,12 +511,15 @@ def floor_lamp(rng: np.random.Generator) -> Furniture:
     parts = [
         cylinder((0, 0, 0.015), base_d, 0.03, stand),
         cylinder((0, 0, 0.03 + 0.5 * (h - shade_h - 0.03)), pole_d, h - shade_h - 0.03, stand),
-        cylinder((0, 0, h - 0.5 * shade_h), shade_d, shade_h, shade, taper=(1.0, float(rng.uniform(0.55, 0.85)))),
+        cylinder(
+            (0, 0, h - 0.5 * shade_h), shade_d, shade_h, shade, taper=(1.0, float(rng.uniform(0.55, 0.85)))
+        ),
     ]
     return _finish("floor_lamp", parts, [])
 
 
 def tv_stand(rng: np.random.Generator) -> Furniture:
+    """Low unit: closed compartments with doors left and right, an open shelf between."""
     w, d, h = float(rng.uniform(1.2, 2.0)), float(rng.uniform(0.35, 0.5)), float(rng.uniform(0.4, 0.6))
     body, front, handle = board(rng), board(rng), metal(rng)
     t = 0.025
@@ -434,23 +534,40 @@ def tv_stand(rng: np.random.Generator) -> Furniture:
         # closed compartments left and right of the open middle
         box_from_bounds((-0.5 * w, -0.5 * d + 0.01, z0 + t), (-0.5 * open_w, 0.5 * d - 0.018, h - t), body),
         box_from_bounds((0.5 * open_w, -0.5 * d + 0.01, z0 + t), (0.5 * w, 0.5 * d - 0.018, h - t), body),
-        box_from_bounds((-0.5 * open_w, -0.5 * d + 0.01, 0.5 * (z0 + h) - 0.01), (0.5 * open_w, 0.5 * d, 0.5 * (z0 + h) + 0.01), body),
+        box_from_bounds(
+            (-0.5 * open_w, -0.5 * d + 0.01, 0.5 * (z0 + h) - 0.01),
+            (0.5 * open_w, 0.5 * d, 0.5 * (z0 + h) + 0.01),
+            body,
+        ),
     ]
     side_w = 0.5 * (w - open_w)
     for sx in (-1, 1):
         doors = _doors(side_w, d, z0 + t, h - t, 1, front, handle)
-        parts += [p._replace(centre=(p.centre[0] + sx * 0.5 * (open_w + side_w), p.centre[1] - 0.018, p.centre[2])) for p in doors]
+        parts += transform_parts(doors, (sx * 0.5 * (open_w + side_w), -0.018), 0)
     supports = [Support(-0.5 * w, 0.5 * w, -0.5 * d, 0.5 * d, h, 1.2),
-                Support(-0.5 * open_w, 0.5 * open_w, -0.5 * d + 0.01, 0.5 * d, z0 + t, 0.5 * (h - z0) - t - 0.02, "shelf")]
+                Support(
+                    -0.5 * open_w,
+                    0.5 * open_w,
+                    -0.5 * d + 0.01,
+                    0.5 * d,
+                    z0 + t,
+                    0.5 * (h - z0) - t - 0.02,
+                    "shelf",
+                )]
     return _finish("tv_stand", parts, supports)
 
 
 def plant(rng: np.random.Generator) -> Furniture:
+    """Tapered pot with 2-4 stacked tapering foliage layers."""
     pot_d = float(rng.uniform(0.22, 0.45))
     pot_h = float(rng.uniform(0.2, 0.45))
-    pot = paint(rng) if rng.random() < 0.6 else Material(_jitter(rng, (0.62, 0.36, 0.24)), _jitter(rng, (0.5, 0.3, 0.2)), NOISE, 0.03)
+    pot = paint(rng) if rng.random() < 0.6 else Material(
+        _jitter(rng, (0.62, 0.36, 0.24)), _jitter(rng, (0.5, 0.3, 0.2)), NOISE, 0.03
+    )
     leaf_a = _jitter(rng, (0.2, 0.42, 0.16), 0.1)
-    leaf = Material(leaf_a, tuple(float(x) for x in np.asarray(leaf_a) * 0.55), NOISE, float(rng.uniform(0.02, 0.05)))
+    leaf = Material(
+        leaf_a, tuple(float(x) for x in np.asarray(leaf_a) * 0.55), NOISE, float(rng.uniform(0.02, 0.05))
+    )
     parts = [cylinder((0, 0, 0.5 * pot_h), pot_d, pot_h, pot, taper=(float(rng.uniform(0.7, 0.9)), 1.0))]
     z = pot_h
     n = int(rng.integers(2, 5))
@@ -488,7 +605,11 @@ def ottoman(rng: np.random.Generator) -> Furniture:
         n = int(rng.integers(3, 5))
         for k in range(n):
             a = 2 * np.pi * k / n
-            parts.append(cylinder((0.3 * dia * np.cos(a), 0.3 * dia * np.sin(a), 0.5 * (h - 0.04)), 0.03, h - 0.04, mat))
+            parts.append(
+                cylinder(
+                    (0.3 * dia * np.cos(a), 0.3 * dia * np.sin(a), 0.5 * (h - 0.04)), 0.03, h - 0.04, mat
+                ),
+            )
     return _finish("ottoman", parts, [])
 
 
@@ -549,7 +670,14 @@ def book_stack(rng: np.random.Generator) -> list[Part]:
         t = float(rng.uniform(0.02, 0.05))
         c = _jitter(rng, _FABRICS[rng.integers(len(_FABRICS))], 0.15)
         offset = rng.uniform(-0.01, 0.01, 2)
-        parts.append(box((offset[0], offset[1], z + 0.5 * t), (w, d, t), Material(c, c, PLAIN, 0.1), float(rng.uniform(-0.15, 0.15))))
+        parts.append(
+            box(
+                (offset[0], offset[1], z + 0.5 * t),
+                (w, d, t),
+                Material(c, c, PLAIN, 0.1),
+                float(rng.uniform(-0.15, 0.15)),
+            ),
+        )
         z += t
     return parts
 
@@ -589,11 +717,17 @@ def television(rng: np.random.Generator) -> list[Part]:
     return [
         box((0, 0, 0.01), (0.35, 0.2, 0.02), black),
         box((0, -0.03, 0.06), (0.06, 0.04, 0.1), black),
-        box((0, 0, 0.1 + 0.5 * sh), (sw, 0.05, sh), Material((0.02, 0.02, 0.03), (0.08, 0.1, 0.16), NOISE, 0.3)),
+        box(
+            (0, 0, 0.1 + 0.5 * sh),
+            (sw, 0.05, sh),
+            Material((0.02, 0.02, 0.03), (0.08, 0.1, 0.16), NOISE, 0.3),
+        ),
     ]
 
 
-_TOP_ITEMS = ((vase, 0.22), (bowl, 0.14), (book_stack, 0.22), (table_lamp, 0.16), (small_box, 0.16), (monitor, 0.1))
+_TOP_ITEMS = (
+    (vase, 0.22), (bowl, 0.14), (book_stack, 0.22), (table_lamp, 0.16), (small_box, 0.16), (monitor, 0.1)
+)
 
 
 def clutter_item(rng: np.random.Generator, max_height: float) -> list[Part]:

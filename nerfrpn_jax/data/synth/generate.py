@@ -101,9 +101,16 @@ def make_one(out: str, index: int, config: SynthConfig) -> dict:
             "boxes_world": scene.boxes_world,
         },
     )
-    stats = {"name": name, "seed": scene.seed, "room_type": scene.room_type, "n_objects": len(scene.categories),
-             "categories": scene.categories, "resolution": list(scene.frame.resolution),
-             "room_size": [round(float(v), 4) for v in scene.room.size], "grid_seconds": round(t_grid, 4)}
+    stats = {
+        "name": name,
+        "seed": scene.seed,
+        "room_type": scene.room_type,
+        "n_objects": len(scene.categories),
+        "categories": scene.categories,
+        "resolution": list(scene.frame.resolution),
+        "room_size": [round(float(v), 4) for v in scene.room.size],
+        "grid_seconds": round(t_grid, 4),
+    }
     if config.images:
         t1 = time.perf_counter()
         from nerfrpn_jax.data.synth.transforms import write_nerf_scene

@@ -55,9 +55,8 @@ class RoomMesh:
         """
         origins = np.asarray(origins, np.float64)
         directions = np.asarray(directions, np.float64)
-        face = np.asarray(
-            self._scene.run((origins - self._shift).astype(np.float32), directions.astype(np.float32)), np.int64
-        )
+        shifted = (origins - self._shift).astype(np.float32)
+        face = np.asarray(self._scene.run(shifted, directions.astype(np.float32)), np.int64)
         t = np.full(len(origins), np.inf)
         hit = np.flatnonzero(face >= 0)
         f = face[hit]
@@ -84,6 +83,8 @@ class RoomMesh:
             g = np.stack([local[:, 0] / half[:, 0] ** 2, local[:, 1] / half[:, 1] ** 2], axis=1)
             g /= np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-12)
             c, s = np.cos(self.parts.yaw[ids]), np.sin(self.parts.yaw[ids])
-            smooth = np.stack([c * g[:, 0] - s * g[:, 1], s * g[:, 0] + c * g[:, 1], normals[side, 2]], axis=1)
+            smooth = np.stack(
+                [c * g[:, 0] - s * g[:, 1], s * g[:, 0] + c * g[:, 1], normals[side, 2]], axis=1
+            )
             normals[side] = smooth / np.linalg.norm(smooth, axis=1, keepdims=True)
         return normals

@@ -83,7 +83,9 @@ def rasterize(parts: PartTable, frame: GridFrame, supersample: int = 4) -> tuple
     for p in range(len(parts)):
         if (i1[p] <= i0[p]).any():
             continue
-        centres = [origin[a] + (np.arange(i0[p, a], i1[p, a]) + 0.5) * v - parts.centre[p, a] for a in range(3)]
+        centres = [
+            origin[a] + (np.arange(i0[p, a], i1[p, a]) + 0.5) * v - parts.centre[p, a] for a in range(3)
+        ]
         dx, dy, dz = centres
         c, s = np.cos(parts.yaw[p]), np.sin(parts.yaw[p])
         lx = c * dx[:, None] + s * dy[None, :]  # (nx, ny) local coordinates of voxel centres

@@ -98,7 +98,9 @@ class PlacedObject:
     @property
     def footprint(self) -> Footprint:
         hw, hl, _ = self.half_extents
-        return Footprint(float(self.position[0]), float(self.position[1]), float(hw), float(hl), float(self.yaw))
+        return Footprint(
+            float(self.position[0]), float(self.position[1]), float(hw), float(hl), float(self.yaw)
+        )
 
     def to_world(self, local_xy) -> np.ndarray:
         return _rotate(local_xy, self.yaw) + self.position
@@ -159,7 +161,9 @@ class Layout:
             depth = hw * abs(np.sin(tilt)) + hl * abs(np.cos(tilt))
             if 2 * along > w.length - 2 * BASEBOARD_DEPTH:
                 continue
-            s = self.rng.uniform(-0.5 * w.length + along + BASEBOARD_DEPTH, 0.5 * w.length - along - BASEBOARD_DEPTH)
+            s = self.rng.uniform(
+                -0.5 * w.length + along + BASEBOARD_DEPTH, 0.5 * w.length - along - BASEBOARD_DEPTH
+            )
             gap = BASEBOARD_DEPTH + (0.0 if self.rng.random() < 0.4 else self.rng.uniform(0.0, 0.04))
             pos = w.origin + w.tangent * s + w.normal * (depth + gap)
             obj = self.add(PlacedObject(furniture, pos, w.yaw + tilt, w.index))
@@ -194,17 +198,24 @@ class Layout:
         for _ in range(tries):
             sx, sy = self.rng.choice([-1, 1], 2)
             gap = self.rng.uniform(0.0, 0.15, 2)
-            pos = np.array([sx * (self._hi[0] - r * 1.0 - gap[0]), sy * (self._hi[1] - r * 1.0 - gap[1])])
-            yaw = float(np.arctan2(pos[0], -pos[1])) if self.rng.random() < 0.5 else float(self.rng.uniform(-np.pi, np.pi))
+            pos = np.array([sx * (self._hi[0] - r - gap[0]), sy * (self._hi[1] - r - gap[1])])
+            if self.rng.random() < 0.5:
+                yaw = float(np.arctan2(pos[0], -pos[1]))  # facing the room centre
+            else:
+                yaw = float(self.rng.uniform(-np.pi, np.pi))
             obj = self.add(PlacedObject(furniture, pos, yaw))
             if obj is not None:
                 return obj
         return None
 
-    def beside(self, anchor: PlacedObject, furniture: fur.Furniture, offset_local, rel_yaw: float = 0.0) -> PlacedObject | None:
+    def beside(
+        self, anchor: PlacedObject, furniture: fur.Furniture, offset_local, rel_yaw: float = 0.0
+    ) -> PlacedObject | None:
         """Places the object at ``offset_local`` (metres, anchor frame) with yaw anchor + rel_yaw."""
         pos = anchor.to_world(offset_local)
-        return self.add(PlacedObject(furniture, pos, anchor.yaw + rel_yaw, anchor.wall if rel_yaw == 0 else -1))
+        return self.add(
+            PlacedObject(furniture, pos, anchor.yaw + rel_yaw, anchor.wall if rel_yaw == 0 else -1)
+        )
 
 
 def _half_xy(furniture: fur.Furniture) -> tuple[float, float]:
@@ -326,7 +337,9 @@ def sofa_group(lay: Layout) -> None:
         lamp = fur.build("floor_lamp", rng)
         lhw, lhl = _half_xy(lamp)
         side = int(rng.choice([-1, 1]))
-        lay.beside(sofa, lamp, (side * (shw + _touch_gap(rng) + lhw), -shl + lhl + float(rng.uniform(0.0, 0.15))))
+        lay.beside(
+            sofa, lamp, (side * (shw + _touch_gap(rng) + lhw), -shl + lhl + float(rng.uniform(0.0, 0.15)))
+        )
     # A TV stand facing the sofa from the opposite wall.
     if sofa.wall >= 0 and rng.random() < 0.75:
         tv = lay.against_wall(fur.build("tv_stand", rng), wall=(sofa.wall + 2) % 4, tries=20)
@@ -401,29 +414,54 @@ def _single(category: str, where: str) -> Callable[[Layout], None]:
 
 
 # Room types: (mandatory first group, [(group, weight, repeatable)]).
-ROOM_TYPES: dict[str, tuple[Callable[[Layout], None], list[tuple[Callable[[Layout], None], float, bool]]]] = {
+_Group = Callable[[Layout], None]
+ROOM_TYPES: dict[str, tuple[_Group, list[tuple[_Group, float, bool]]]] = {
     "bedroom": (bed_group, [
-        (storage_group, 0.8, False), (_single("cabinet", "wall"), 0.5, True), (desk_group, 0.35, False),
-        (_single("armchair", "facing"), 0.3, False), (_single("plant", "corner"), 0.5, True),
-        (_single("floor_lamp", "corner"), 0.3, False), (bookshelf_run, 0.3, False), (_single("ottoman", "free"), 0.2, False),
+        (storage_group, 0.8, False),
+        (_single("cabinet", "wall"), 0.5, True),
+        (desk_group, 0.35, False),
+        (_single("armchair", "facing"), 0.3, False),
+        (_single("plant", "corner"), 0.5, True),
+        (_single("floor_lamp", "corner"), 0.3, False),
+        (bookshelf_run, 0.3, False),
+        (_single("ottoman", "free"), 0.2, False),
     ]),
     "living": (sofa_group, [
-        (bookshelf_run, 0.5, False), (_single("cabinet", "wall"), 0.5, True), (_single("plant", "corner"), 0.7, True),
-        (dining_group, 0.4, False), (_single("armchair", "facing"), 0.3, True), (_single("ottoman", "free"), 0.3, True),
-        (_single("floor_lamp", "corner"), 0.3, False), (_single("tv_stand", "wall"), 0.15, False),
+        (bookshelf_run, 0.5, False),
+        (_single("cabinet", "wall"), 0.5, True),
+        (_single("plant", "corner"), 0.7, True),
+        (dining_group, 0.4, False),
+        (_single("armchair", "facing"), 0.3, True),
+        (_single("ottoman", "free"), 0.3, True),
+        (_single("floor_lamp", "corner"), 0.3, False),
+        (_single("tv_stand", "wall"), 0.15, False),
     ]),
     "dining": (dining_group, [
-        (_single("cabinet", "wall"), 0.7, True), (_single("plant", "corner"), 0.6, True), (bookshelf_run, 0.3, False),
-        (_single("floor_lamp", "corner"), 0.3, False), (sofa_group, 0.2, False), (_single("chair", "free"), 0.2, True),
+        (_single("cabinet", "wall"), 0.7, True),
+        (_single("plant", "corner"), 0.6, True),
+        (bookshelf_run, 0.3, False),
+        (_single("floor_lamp", "corner"), 0.3, False),
+        (sofa_group, 0.2, False),
+        (_single("chair", "free"), 0.2, True),
     ]),
     "study": (desk_group, [
-        (bookshelf_run, 0.8, True), (_single("cabinet", "wall"), 0.5, False), (_single("armchair", "facing"), 0.4, False),
-        (_single("plant", "corner"), 0.5, True), (_single("floor_lamp", "corner"), 0.4, False), (desk_group, 0.2, False),
-        (_single("sofa", "wall"), 0.2, False), (_single("ottoman", "free"), 0.2, False),
+        (bookshelf_run, 0.8, True),
+        (_single("cabinet", "wall"), 0.5, False),
+        (_single("armchair", "facing"), 0.4, False),
+        (_single("plant", "corner"), 0.5, True),
+        (_single("floor_lamp", "corner"), 0.4, False),
+        (desk_group, 0.2, False),
+        (_single("sofa", "wall"), 0.2, False),
+        (_single("ottoman", "free"), 0.2, False),
     ]),
 }
-_FILLERS = (_single("plant", "corner"), _single("ottoman", "free"), _single("floor_lamp", "corner"), _single("chair", "free"),
-            _single("plant", "free"))
+_FILLERS = (
+    _single("plant", "corner"),
+    _single("ottoman", "free"),
+    _single("floor_lamp", "corner"),
+    _single("chair", "free"),
+    _single("plant", "free"),
+)
 
 
 def lay_out(room: Room, rng: np.random.Generator, room_type: str | None = None,
@@ -565,7 +603,9 @@ def _wall_frames(lay: Layout) -> None:
                       for o in lay.room.openings + placed)
         centre = wall.origin + wall.tangent * s + wall.normal * 0.0125
         fp = Footprint(float(centre[0]), float(centre[1]), 0.5 * fw, 0.05, wall.yaw)
-        blocked = blocked or any(o.half_extents[2] > z0 and footprints_overlap(fp, o.footprint) for o in lay.objects)
+        blocked = blocked or any(
+            o.half_extents[2] > z0 and footprints_overlap(fp, o.footprint) for o in lay.objects
+        )
         if blocked:
             continue
         placed.append((wall.index, s0, s1, z0, z1))

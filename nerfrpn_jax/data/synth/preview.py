@@ -18,7 +18,9 @@ def overview_camera(scene) -> np.ndarray:
     best = None
     for sx in (-1, 1):
         for sy in (-1, 1):
-            eye = np.array([sx * (0.5 * scene.room.size[0] - 0.35), sy * (0.5 * scene.room.size[1] - 0.35), hi[2] - 0.35])
+            eye = np.array(
+                [sx * (0.5 * scene.room.size[0] - 0.35), sy * (0.5 * scene.room.size[1] - 0.35), hi[2] - 0.35]
+            )
             clearance = scene.parts.signed_distance(eye[None]).min()
             if best is None or clearance > best[0]:
                 best = (clearance, eye)
@@ -32,7 +34,8 @@ def top_down_density(scene) -> np.ndarray:
     alpha = scene.alpha
     frame = scene.frame
     z = frame.bbox_min[2] + (np.arange(frame.resolution[2]) + 0.5) * frame.voxel_size[2]
-    layers = (z > 0.02 + 0.5 * frame.voxel_size[2]) & (z < scene.room.size[2] - 0.5 * frame.voxel_size[2] - 0.02)
+    half_voxel = 0.5 * frame.voxel_size[2]
+    layers = (z > 0.02 + half_voxel) & (z < scene.room.size[2] - half_voxel - 0.02)
     return alpha[:, :, layers].mean(axis=2)
 
 
@@ -49,7 +52,9 @@ def write_preview(scene, path: str, rendered: np.ndarray | None = None, size: in
 
     if rendered is None:
         intr = Intrinsics.from_fov(size, int(size * 0.75), 80.0)
-        rendered = render_views(scene.mesh, intr, overview_camera(scene)[None], scene.room.light_position)[0][0]
+        rendered = render_views(
+            scene.mesh, intr, overview_camera(scene)[None], scene.room.light_position
+        )[0][0]
     density = top_down_density(scene)
     corners = padded_box_op(box_corners_bev, scene.boxes_voxel)
     fig, axes = plt.subplots(1, 2, figsize=(12, 5.2), gridspec_kw={"width_ratios": [1, 1.2]})
@@ -61,13 +66,16 @@ def write_preview(scene, path: str, rendered: np.ndarray | None = None, size: in
     for k, (c, cat) in enumerate(zip(corners, scene.categories)):
         ax.add_patch(Polygon(c, closed=True, fill=False, edgecolor=colours(k % 20), linewidth=1.6))
         centre = c.mean(axis=0)
-        ax.text(centre[0], centre[1], cat.replace("_", " "), color="white", fontsize=6.5, ha="center", va="center",
-                bbox=dict(facecolor=colours(k % 20), alpha=0.6, pad=0.8, linewidth=0))
+        label_box = dict(facecolor=colours(k % 20), alpha=0.6, pad=0.8, linewidth=0)
+        ax.text(centre[0], centre[1], cat.replace("_", " "), color="white", fontsize=6.5, ha="center",
+                va="center", bbox=label_box)
     ax.set_xlim(0, res[0])
     ax.set_ylim(0, res[1])
     ax.set_xlabel("x (voxels)")
     ax.set_ylabel("y (voxels)")
-    ax.set_title(f"{scene.name}: {scene.room_type}, {len(scene.categories)} objects, grid {tuple(res)}", fontsize=9)
+    ax.set_title(
+        f"{scene.name}: {scene.room_type}, {len(scene.categories)} objects, grid {tuple(res)}", fontsize=9
+    )
     axes[1].imshow(np.clip(rendered, 0, 1))
     axes[1].set_axis_off()
     axes[1].set_title("rendered view", fontsize=9)

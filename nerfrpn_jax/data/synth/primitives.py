@@ -63,7 +63,14 @@ def cylinder(centre, diameter, height, material: Material, taper=(1.0, 1.0), yaw
     t = (float(taper[0]), float(taper[1]))
     if max(t) != 1.0 or min(t) <= 0.0:
         raise ValueError(f"cylinder: taper must lie in (0, 1] with max 1, found {t}")
-    return Part(CYLINDER, tuple(map(float, centre)), (float(d[0]), float(d[1]), float(height)), material, float(yaw), t)
+    return Part(
+        CYLINDER,
+        tuple(map(float, centre)),
+        (float(d[0]), float(d[1]), float(height)),
+        material,
+        float(yaw),
+        t,
+    )
 
 
 def transform_parts(parts: Sequence[Part], position, yaw: float) -> list[Part]:
@@ -235,8 +242,8 @@ def _box_mesh() -> tuple[np.ndarray, np.ndarray]:
 def _cylinder_mesh(sections: int) -> tuple[np.ndarray, np.ndarray]:
     """Unit-diameter, unit-height cylinder template: ring vertices (2S), then 2 cap centres.
 
-    Returns vertices (2S + 2, 3) with a flag column layout: x, y, z in [-0.5, 0.5]; faces
-    (4S, 3) wound outward. Bottom ring indices [0, S), top ring [S, 2S).
+    Returns vertices (2S + 2, 3) with x, y, z in [-0.5, 0.5] and faces (4S, 3) wound
+    outward. Bottom ring indices [0, S), top ring [S, 2S), then the bottom and top centres.
     """
     phi = 2.0 * np.pi * np.arange(sections) / sections
     ring = 0.5 * np.stack([np.cos(phi), np.sin(phi)], axis=1)

@@ -29,7 +29,9 @@ LAMP_STRENGTH = 0.75
 LAMP_FALLOFF = 3.0  # metres at which the lamp's contribution halves
 
 
-def shade(mesh: RoomMesh, origins: np.ndarray, directions: np.ndarray, light_position: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def shade(
+    mesh: RoomMesh, origins: np.ndarray, directions: np.ndarray, light_position: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Casts rays and shades their first hits.
 
     Args:

@@ -109,10 +109,14 @@ class Room:
             ((0.0, ly), (-1.0, 0.0), (0.0, -1.0), 2 * lx),
             ((-lx, 0.0), (0.0, -1.0), (1.0, 0.0), 2 * ly),
         )
-        return [Wall(i, np.array(o), np.array(t), np.array(n), float(L)) for i, (o, t, n, L) in enumerate(spec)]
+        return [
+            Wall(i, np.array(o), np.array(t), np.array(n), float(L)) for i, (o, t, n, L) in enumerate(spec)
+        ]
 
 
-def _wall_box(wall: Wall, s0: float, s1: float, z0: float, z1: float, d0: float, d1: float, material: Material) -> Part:
+def _wall_box(
+    wall: Wall, s0: float, s1: float, z0: float, z1: float, d0: float, d1: float, material: Material
+) -> Part:
     """An axis-aligned slab on ``wall``: [s0, s1] along it, [d0, d1] from its face into the room."""
     a = wall.origin + wall.tangent * s0 + wall.normal * d0
     b = wall.origin + wall.tangent * s1 + wall.normal * d1
@@ -137,10 +141,14 @@ def _floor_material(rng: np.random.Generator) -> Material:
 def _wall_material(rng: np.random.Generator) -> Material:
     base = np.array([0.93, 0.92, 0.88])
     if rng.random() < 0.45:
-        tint = np.array([[0.9, 0.95, 1.0], [1.0, 0.95, 0.85], [0.88, 0.97, 0.88], [1.0, 0.9, 0.88]])[rng.integers(4)]
+        tint = np.array(
+            [[0.9, 0.95, 1.0], [1.0, 0.95, 0.85], [0.88, 0.97, 0.88], [1.0, 0.9, 0.88]]
+        )[rng.integers(4)]
         base = base * tint * rng.uniform(0.85, 1.0)
     if rng.random() < 0.25:  # wallpaper
-        return Material(tuple(base), tuple(base * rng.uniform(0.82, 0.92)), STRIPES, float(rng.uniform(0.08, 0.2)), 0)
+        return Material(
+            tuple(base), tuple(base * rng.uniform(0.82, 0.92)), STRIPES, float(rng.uniform(0.08, 0.2)), 0
+        )
     return Material(tuple(base), tuple(base), PLAIN, 0.5)
 
 
@@ -180,7 +188,11 @@ def make_room(rng: np.random.Generator, size=None, has_ceiling: bool | None = No
     # Door: a panel 3 cm proud of the wall with a frame and a handle; 0.9 m kept clear in front.
     wall = walls[int(rng.integers(4))]
     door_w, door_h = float(rng.uniform(0.8, 0.95)), float(rng.uniform(2.0, min(2.15, h - 0.2)))
-    s_mid = float(rng.uniform(-0.5 * wall.length + 0.2 + 0.5 * door_w + 0.07, 0.5 * wall.length - 0.2 - 0.5 * door_w - 0.07))
+    s_mid = float(
+        rng.uniform(
+            -0.5 * wall.length + 0.2 + 0.5 * door_w + 0.07, 0.5 * wall.length - 0.2 - 0.5 * door_w - 0.07
+        ),
+    )
     s0, s1 = s_mid - 0.5 * door_w, s_mid + 0.5 * door_w
     door_mat = wood(rng, 2) if rng.random() < 0.6 else paint(rng)
     frame_mat = Material((0.9, 0.9, 0.88), (0.9, 0.9, 0.88), PLAIN, 0.3) if rng.random() < 0.6 else door_mat
@@ -202,20 +214,27 @@ def make_room(rng: np.random.Generator, size=None, has_ceiling: bool | None = No
         win_w = float(rng.uniform(0.8, min(1.8, wall.length - 0.8)))
         sill = float(rng.uniform(0.8, 1.0))
         top = min(sill + float(rng.uniform(1.0, 1.5)), h - 0.2)
-        s_mid = float(rng.uniform(-0.5 * wall.length + 0.3 + 0.5 * win_w, 0.5 * wall.length - 0.3 - 0.5 * win_w))
+        s_mid = float(
+            rng.uniform(-0.5 * wall.length + 0.3 + 0.5 * win_w, 0.5 * wall.length - 0.3 - 0.5 * win_w)
+        )
         s0, s1 = s_mid - 0.5 * win_w, s_mid + 0.5 * win_w
         if any(o[0] == wall.index and s0 - 0.15 < o[2] and o[1] < s1 + 0.15 for o in openings):
             continue
-        frame = Material((0.92, 0.92, 0.9), (0.92, 0.92, 0.9), PLAIN, 0.3) if rng.random() < 0.7 else wood(rng)
+        white = Material((0.92, 0.92, 0.9), (0.92, 0.92, 0.9), PLAIN, 0.3)
+        frame = white if rng.random() < 0.7 else wood(rng)
         parts.append(_wall_box(wall, s0, s1, sill, top, 0.0, 0.01, glass))
         parts.append(_wall_box(wall, s0 - 0.05, s0, sill, top, 0.0, 0.03, frame))
         parts.append(_wall_box(wall, s1, s1 + 0.05, sill, top, 0.0, 0.03, frame))
         parts.append(_wall_box(wall, s0 - 0.05, s1 + 0.05, top, top + 0.05, 0.0, 0.03, frame))
         parts.append(_wall_box(wall, s0 - 0.08, s1 + 0.08, sill - 0.04, sill, 0.0, 0.06, frame))
-        parts.append(_wall_box(wall, s0, s1, 0.5 * (sill + top) - 0.02, 0.5 * (sill + top) + 0.02, 0.01, 0.03, frame))
+        parts.append(
+            _wall_box(wall, s0, s1, 0.5 * (sill + top) - 0.02, 0.5 * (sill + top) + 0.02, 0.01, 0.03, frame)
+        )
         a = wall.origin + wall.tangent * (s0 - 0.1)
         b = wall.origin + wall.tangent * (s1 + 0.1) + wall.normal * 0.1
-        keepouts.append(KeepOut(np.array([*np.minimum(a, b), sill - 0.04]), np.array([*np.maximum(a, b), top + 0.05])))
+        keepouts.append(
+            KeepOut(np.array([*np.minimum(a, b), sill - 0.04]), np.array([*np.maximum(a, b), top + 0.05]))
+        )
         openings.append((wall.index, s0 - 0.08, s1 + 0.08, sill - 0.04, top + 0.05))
 
     # Baseboards, interrupted by the door; east/west ones stop short of the corners.

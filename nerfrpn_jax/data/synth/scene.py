@@ -76,7 +76,9 @@ class SynthScene:
     def owner_grid(self) -> np.ndarray:
         """(W, L, H) int32: labelled object index (>= 0) of each voxel's dominant part,
         `BACKGROUND` (-1) for the shell, `CLUTTER` (-2) for clutter, `EMPTY` (-3) for empty voxels."""
-        return np.where(self.part_id >= 0, self.parts.owner[np.maximum(self.part_id, 0)], EMPTY).astype(np.int32)
+        return np.where(
+            self.part_id >= 0, self.parts.owner[np.maximum(self.part_id, 0)], EMPTY
+        ).astype(np.int32)
 
 
 def object_box_world(obj: PlacedObject) -> np.ndarray:
@@ -115,7 +117,9 @@ def generate_scene(
     """
     seed = int(seed)
     spec = parse_corruption(corrupt)
-    layout_rng, texture_rng, corrupt_rng = (np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(3))
+    layout_rng, texture_rng, corrupt_rng = (
+        np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(3)
+    )
     room = make_room(layout_rng, room_size, has_ceiling)
     room_type, lay = lay_out(room, layout_rng, room_type)
     parts, owners = list(room.parts), [BACKGROUND] * len(room.parts)
@@ -163,7 +167,9 @@ def padded_box_op(fn, boxes: np.ndarray) -> np.ndarray:
 
 def _interior_mask(frame: GridFrame, room: Room) -> np.ndarray:
     """(W, L, H) bool: voxel centres strictly inside the room interior."""
-    axes = [frame.bbox_min[a] + (np.arange(frame.resolution[a]) + 0.5) * frame.voxel_size[a] for a in range(3)]
+    axes = [
+        frame.bbox_min[a] + (np.arange(frame.resolution[a]) + 0.5) * frame.voxel_size[a] for a in range(3)
+    ]
     lo, hi = room.interior_min, room.interior_max
     inside = [(ax > lo[a]) & (ax < hi[a]) for a, ax in enumerate(axes)]
     return inside[0][:, None, None] & inside[1][None, :, None] & inside[2][None, None, :]

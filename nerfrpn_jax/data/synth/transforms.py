@@ -55,7 +55,9 @@ class ViewConfig:
 
     def __post_init__(self):
         if self.general < 1 or self.per_object < 0 or self.size < 8 or self.test_every < 0:
-            raise ValueError(f"ViewConfig: need general >= 1, per_object >= 0, size >= 8, test_every >= 0, found {self}")
+            raise ValueError(
+                f"ViewConfig: need general >= 1, per_object >= 0, size >= 8, test_every >= 0, found {self}"
+            )
 
 
 def _write_png(path: Path, array: np.ndarray) -> None:
@@ -89,12 +91,18 @@ def write_nerf_scene(scene, out_dir, views: ViewConfig = ViewConfig(), progress:
     for i in range(len(c2w)):
         file_path = f"images/r_{i:04d}.png"
         _write_png(out / file_path, np.round(rgb[i] * 255).astype(np.uint8))
-        frame = {"file_path": file_path, "transform_matrix": c2w[i].tolist(), "kind": kinds[i], "object_index": int(objects[i])}
+        frame = {
+            "file_path": file_path,
+            "transform_matrix": c2w[i].tolist(),
+            "kind": kinds[i],
+            "object_index": int(objects[i]),
+        }
         if views.depth:
             frame["depth_file_path"] = f"depth/r_{i:04d}.png"
             mm = np.clip(np.round(depth[i] / DEPTH_UNIT), 0, 65535).astype(np.uint16)
             _write_png(out / frame["depth_file_path"], mm)
-        held_out = kinds[i] == "general" and views.test_every > 0 and n_general % views.test_every == views.test_every - 1
+        every = views.test_every
+        held_out = kinds[i] == "general" and every > 0 and n_general % every == every - 1
         n_general += kinds[i] == "general"
         (test if held_out else train).append(file_path)
         frames.append(frame)

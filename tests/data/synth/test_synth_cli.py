@@ -10,8 +10,8 @@ from nerfrpn_jax.data.layout import load_scene, load_split
 from nerfrpn_jax.data.synth.generate import SynthConfig, scene_seed, split_names
 from nerfrpn_jax.data.synth.scene import generate_scene
 
-TINY = ["--num-scenes", "2", "--seed", "3", "--max-res", "32", "--views-general", "4", "--views-per-object", "1",
-        "--image-size", "24"]
+TINY = ["--num-scenes", "2", "--seed", "3", "--max-res", "32",
+        "--views-general", "4", "--views-per-object", "1", "--image-size", "24"]
 
 
 @pytest.fixture(scope="module")
@@ -54,7 +54,9 @@ def test_validate_passes_then_fails_on_bad_data(dataset, tmp_path, capsys):
     shutil.copytree(dataset, bad, ignore=shutil.ignore_patterns("nerf", "preview"))
     (bad / "features" / "synth_00000.npz").write_bytes(b"not an npz")
     (bad / "features" / "synth_00001.npz").unlink()
-    assert main(["data", "validate", "--root", str(bad), "--split-file", str(bad / "synth_split.npz"), "--quiet"]) == 1
+    assert main(
+        ["data", "validate", "--root", str(bad), "--split-file", str(bad / "synth_split.npz"), "--quiet"]
+    ) == 1
     err = capsys.readouterr().err
     assert "synth_00000" in err and "synth_00001" in err
 
@@ -62,11 +64,13 @@ def test_validate_passes_then_fails_on_bad_data(dataset, tmp_path, capsys):
 def test_synth_is_deterministic_and_rejects_bad_options(tmp_path, capsys):
     a, b = tmp_path / "a", tmp_path / "b"
     for out in (a, b):
-        assert main(["data", "synth", "--out", str(out), "--num-scenes", "1", "--seed", "9", "--max-res", "16",
-                     "--corrupt", "--quiet"]) == 0
+        args = ["--num-scenes", "1", "--seed", "9", "--max-res", "16", "--corrupt", "--quiet"]
+        assert main(["data", "synth", "--out", str(out), *args]) == 0
     fa, fb = np.load(a / "features" / "synth_00000.npz"), np.load(b / "features" / "synth_00000.npz")
     assert np.array_equal(fa["rgbsigma"], fb["rgbsigma"])
-    assert main(["data", "synth", "--out", str(tmp_path / "c"), "--num-scenes", "1", "--corrupt", "fog=2"]) == 2
+    assert main(
+        ["data", "synth", "--out", str(tmp_path / "c"), "--num-scenes", "1", "--corrupt", "fog=2"]
+    ) == 2
     assert "unknown corruption" in capsys.readouterr().err
     with pytest.raises(ValueError):
         SynthConfig(num_scenes=0)

@@ -39,7 +39,9 @@ def test_cubic_grid_frame_keeps_aspect_and_cubic_voxels():
     assert f.resolution[0] == 64 and max(f.resolution) == 64
     np.testing.assert_allclose(f.voxel_size, 4.0 / 64)
     assert f.resolution[1] == int(np.ceil(2.3 / (4.0 / 64) - 1e-6))
-    assert (np.asarray(f.bbox_min) <= (-2.0, -1.0, 0.0)).all() and (np.asarray(f.bbox_max) >= (2.0, 1.3, 2.7)).all()
+    assert (
+        np.asarray(f.bbox_min) <= (-2.0, -1.0, 0.0)
+    ).all() and (np.asarray(f.bbox_max) >= (2.0, 1.3, 2.7)).all()
     with pytest.raises(ValueError):
         cubic_grid_frame((0, 0, 0), (1, 1, 1), 2)
 
@@ -52,7 +54,9 @@ def test_axis_aligned_box_occupancy_is_exact():
     alpha, pid = rasterize(table, frame)
     v = 0.125
     edges = np.arange(17) * v - 1.0
-    cover = [np.clip(np.minimum(edges[1:], hi[a]) - np.maximum(edges[:-1], lo[a]), 0, None) / v for a in range(3)]
+    cover = [
+        np.clip(np.minimum(edges[1:], hi[a]) - np.maximum(edges[:-1], lo[a]), 0, None) / v for a in range(3)
+    ]
     expected = cover[0][:, None, None] * cover[1][None, :, None] * cover[2][None, None, :]
     np.testing.assert_allclose(alpha, expected, atol=1e-6)
     assert ((pid == 0) == (expected > 0)).all()
@@ -87,13 +91,18 @@ def test_touching_parts_add_up_and_overlaps_cap_at_one():
 
 
 def test_local_extents_match_the_mesh():
-    parts = [box((0.3, 0.1, 0.2), (0.5, 0.2, 0.4), RED, yaw=0.4), cylinder((-0.2, 0.3, 0.3), (0.4, 0.2), 0.6, RED, yaw=1.1)]
+    parts = [
+        box((0.3, 0.1, 0.2), (0.5, 0.2, 0.4), RED, yaw=0.4),
+        cylinder((-0.2, 0.3, 0.3), (0.4, 0.2), 0.6, RED, yaw=1.1),
+    ]
     table = PartTable.from_parts(parts, [0, 0], seed=0)
     verts, faces, face_part = part_meshes(table)
     for yaw in (0.0, 0.7):
         lo, hi = local_extents(parts, yaw)
         c, s = np.cos(yaw), np.sin(yaw)
-        local = np.stack([c * verts[:, 0] + s * verts[:, 1], -s * verts[:, 0] + c * verts[:, 1], verts[:, 2]], 1)
+        local = np.stack(
+            [c * verts[:, 0] + s * verts[:, 1], -s * verts[:, 0] + c * verts[:, 1], verts[:, 2]], 1
+        )
         # The mesh is inscribed in the analytic shapes: never outside, and close to tight.
         assert (local.min(0) >= lo - 1e-9).all() and (local.max(0) <= hi + 1e-9).all()
         np.testing.assert_allclose(local.min(0), lo, atol=0.01)
@@ -105,7 +114,9 @@ def test_local_extents_match_the_mesh():
 def test_meshes_are_closed_and_outward():
     import trimesh
 
-    parts = [box((0, 0, 0), (0.5, 0.2, 0.4), RED, yaw=0.4), cylinder((1, 0, 0), 0.4, 0.6, RED, taper=(0.5, 1.0))]
+    parts = [
+        box((0, 0, 0), (0.5, 0.2, 0.4), RED, yaw=0.4), cylinder((1, 0, 0), 0.4, 0.6, RED, taper=(0.5, 1.0))
+    ]
     table = PartTable.from_parts(parts, [0, 0], seed=0)
     verts, faces, face_part = part_meshes(table)
     for p in range(2):
@@ -134,14 +145,24 @@ def test_albedo_patterns_are_in_range_and_deterministic():
         assert 0.0 <= a.min() and a.max() <= 1.0
         assert a.std(axis=0).max() > 0.005, PATTERNS[k]  # every pattern varies in space
     with pytest.raises(ValueError, match="pattern"):
-        albedo(pts[:2], np.zeros((2, 3)), np.zeros((2, 3)), np.full(2, 99), np.ones(2), np.zeros(2, int), np.zeros(2, int))
+        albedo(
+            pts[:2],
+            np.zeros((2, 3)),
+            np.zeros((2, 3)),
+            np.full(2, 99),
+            np.ones(2),
+            np.zeros(2, int),
+            np.zeros(2, int),
+        )
 
 
 def test_voxel_albedo_uses_the_dominant_part():
     frame = _frame(8, 2.0)
     blue = Material((0.0, 0.0, 1.0), (0.0, 0.0, 1.0), 0, 0.2)
     green = Material((0.0, 1.0, 0.0), (0.0, 1.0, 0.0), 0, 0.2)
-    table = PartTable.from_parts([box((-0.5, 0, 0), (1.0, 2.0, 2.0), blue), box((0.5, 0, 0), (1.0, 2.0, 2.0), green)], [0, 1], seed=0)
+    table = PartTable.from_parts(
+        [box((-0.5, 0, 0), (1.0, 2.0, 2.0), blue), box((0.5, 0, 0), (1.0, 2.0, 2.0), green)], [0, 1], seed=0
+    )
     alpha, pid = rasterize(table, frame)
     rgb = voxel_albedo(table, frame, pid)
     assert (rgb[:4, ..., 2] > 0.8).all() and (rgb[:4, ..., 1] == 0).all()
@@ -165,7 +186,9 @@ def test_footprint_overlap_matches_shapely(offset, sizes, yaw_a, yaw_b):
     elif pa.distance(pb) > 1e-6:
         assert not footprints_overlap(a, b)
     # Corners are those of the rotated rectangle.
-    ref = shapely.affinity.rotate(shapely.geometry.box(-sizes[0], -sizes[1], sizes[0], sizes[1]), yaw_a, use_radians=True)
+    ref = shapely.affinity.rotate(
+        shapely.geometry.box(-sizes[0], -sizes[1], sizes[0], sizes[1]), yaw_a, use_radians=True
+    )
     assert pa.hausdorff_distance(ref) < 1e-9
 
 
@@ -181,7 +204,12 @@ def test_parse_corruption():
     assert parse_corruption(None) == {} and parse_corruption("none") == {}
     assert parse_corruption("nerf")["blur"] == 0.7
     assert parse_corruption("blur=1.5, floaters=3") == {"blur": 1.5, "floaters": 3.0}
-    for bad, match in (("fog=1", "unknown corruption"), ("blur", "name=value"), ("blur=x", "not a number"), ("blur=-1", ">= 0")):
+    for bad, match in (
+        ("fog=1", "unknown corruption"),
+        ("blur", "name=value"),
+        ("blur=x", "not a number"),
+        ("blur=-1", ">= 0"),
+    ):
         with pytest.raises(ValueError, match=match):
             parse_corruption(bad)
 

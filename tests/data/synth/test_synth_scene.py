@@ -36,7 +36,9 @@ def _sample_in_parts(parts, ids, rng, n_per_part=64):
             local = local[keep]
         local = local[:n_per_part]
         c, s = np.cos(parts.yaw[p]), np.sin(parts.yaw[p])
-        world = np.stack([c * local[:, 0] - s * local[:, 1], s * local[:, 0] + c * local[:, 1], local[:, 2]], 1)
+        world = np.stack(
+            [c * local[:, 0] - s * local[:, 1], s * local[:, 0] + c * local[:, 1], local[:, 2]], 1
+        )
         out.append(world + parts.centre[p])
     return np.concatenate(out)
 
@@ -143,7 +145,8 @@ def test_grid_frame_and_voxel_boxes(scenes):
         np.testing.assert_allclose(scene.boxes_voxel, expected, rtol=1e-5, atol=1e-4)
         b = scene.boxes_world
         # canonical: w >= l, theta in [-pi/2, pi/2) up to float32 rounding
-        assert (b[:, 3] >= b[:, 4]).all() and (b[:, 6] >= -np.pi / 2 - 1e-6).all() and (b[:, 6] < np.pi / 2).all()
+        assert (b[:, 3] >= b[:, 4]).all()
+        assert (b[:, 6] >= -np.pi / 2 - 1e-6).all() and (b[:, 6] < np.pi / 2).all()
 
 
 def test_boxes_contain_their_voxels(scenes):
