@@ -587,6 +587,12 @@ def add_rug(lay: Layout, centre_xy, yaw: float, size) -> None:
     lay.clutter.append(box((centre_xy[0], centre_xy[1], 0.005), (2 * hw, 2 * hl, 0.01), mat, yaw))
 
 
+def _reach_height(obj: PlacedObject) -> float:
+    """Metres up to which an object and the clutter it may carry on top can reach."""
+    tops = [s.z + s.clearance for s in obj.furniture.supports if s.kind == "top"]
+    return max([obj.half_extents[2]] + tops)
+
+
 def _wall_frames(lay: Layout) -> None:
     """0-3 pictures on walls, away from doors, windows and anything tall in front."""
     rng = lay.rng
@@ -604,7 +610,7 @@ def _wall_frames(lay: Layout) -> None:
         centre = wall.origin + wall.tangent * s + wall.normal * 0.0125
         fp = Footprint(float(centre[0]), float(centre[1]), 0.5 * fw, 0.05, wall.yaw)
         blocked = blocked or any(
-            o.half_extents[2] > z0 and footprints_overlap(fp, o.footprint) for o in lay.objects
+            _reach_height(o) > z0 and footprints_overlap(fp, o.footprint) for o in lay.objects
         )
         if blocked:
             continue

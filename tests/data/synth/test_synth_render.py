@@ -8,14 +8,14 @@ import pytest
 from PIL import Image
 
 from nerfrpn_jax.data.synth.cameras import Intrinsics, look_at, world_rays
-from nerfrpn_jax.data.synth.render import render_views
+from nerfrpn_jax.data.synth.render import BACKGROUND_RGB, render_views
 from nerfrpn_jax.data.synth.scene import generate_scene
 from nerfrpn_jax.data.synth.transforms import DEPTH_UNIT, ViewConfig, load_transforms, write_nerf_scene
 
 
 @pytest.fixture(scope="module")
 def scene():
-    return generate_scene(21, 32)
+    return generate_scene(21, 32, has_ceiling=True)
 
 
 @pytest.fixture(scope="module")
@@ -149,6 +149,15 @@ def test_render_is_deterministic_and_lit(scene):
     b, db = render_views(scene.mesh, intr, c2w, scene.room.light_position)
     assert np.array_equal(a, b) and np.array_equal(da, db)
     assert a.dtype == np.float32 and 0 <= a.min() and a.max() <= 1 and a.std() > 0.01
+
+
+def test_rays_escape_a_room_without_ceiling():
+    open_room = generate_scene(4, 16, has_ceiling=False)
+    intr = Intrinsics.from_fov(8, 8, 60.0)
+    up = look_at((0.0, 0.0, 1.5), (0.0, 0.01, 5.0))[None]  # looking at the sky
+    rgb, depth = render_views(open_room.mesh, intr, up, open_room.room.light_position)
+    assert (depth == 0).all()
+    np.testing.assert_allclose(rgb.reshape(-1, 3), np.broadcast_to(BACKGROUND_RGB, (64, 3)))
 
 
 def test_intrinsics_validation():

@@ -117,6 +117,19 @@ def test_no_two_objects_interpenetrate(scenes):
             assert not _strictly_inside(scene.parts, shell, pts, margin=2e-3).any(), (scene.name, i)
 
 
+def test_clutter_does_not_cut_into_objects(scenes):
+    """Items on tops and shelves, pictures and doors stay outside the labelled objects' parts
+    (rugs, 1 cm on the floor, are the one allowed exception: legs stand through them)."""
+    rng = np.random.default_rng(3)
+    for scene in scenes:
+        p = scene.parts
+        rug = (p.size[:, 2] <= 0.0101) & (np.abs(p.centre[:, 2] - 0.005) < 1e-9)
+        others = np.flatnonzero((p.owner == CLUTTER) & ~rug)
+        pts = _sample_in_parts(p, others, rng, 16)
+        labelled = np.flatnonzero(p.owner >= 0)
+        assert not _strictly_inside(p, labelled, pts, margin=1e-3).any(), scene.name
+
+
 def test_some_objects_touch_walls_or_each_other(scenes):
     touching = 0
     for scene in scenes:
