@@ -15,7 +15,9 @@ The file follows the instant-ngp / nerfstudio convention:
   centres enlarged by `CAMERA_BOX_MARGIN` of its diagonal is used (and reported as such).
 
 A scene folder holds ``transforms.json`` or instead ``transforms_train.json`` (+ optional
-``transforms_test.json`` whose frames become the held-out views).
+``transforms_test.json`` whose frames become the held-out views). In a single
+``transforms.json``, frames whose file_path is listed in ``test_filenames`` (nerfstudio's
+key, written by our generator) are held out; without that key every n-th frame is.
 
 World frame = the file's frame (metres by convention, z up for our generator). Pixel
 ``(row v, column u)`` has its ray through ``(u + 0.5, v + 0.5)``.
@@ -340,19 +342,21 @@ def scene_box(meta: dict, cameras: Cameras, json_path: str) -> tuple[np.ndarray,
 def read_scene(scene_dir: str, holdout_every: int = 8, with_depth: bool = True) -> Scene:
     """Reads a scene folder (see the module docstring).
 
-    With a single ``transforms.json``, every ``holdout_every``-th frame (starting at frame
-    ``holdout_every // 2``) is held out for evaluation; 0 holds out nothing.
+    With a single ``transforms.json``, the frames listed in its ``test_filenames`` are held
+    out; without that key every ``holdout_every``-th frame (starting at frame
+    ``holdout_every // 2``) is, and 0 holds out nothing.
     """
     single = os.path.join(scene_dir, "transforms.json")
     train_json = os.path.join(scene_dir, "transforms_train.json")
     if os.path.isfile(single):
         posed, meta = read_posed_images(single, with_depth)
         n = len(posed.cameras)
-        test_idx = (
-            np.arange(holdout_every // 2, n, holdout_every) if holdout_every and n > 1 else []
-        )
         mask = np.zeros(n, bool)
-        mask[np.asarray(test_idx, int)] = True
+        if "test_filenames" in meta:
+            listed = set(map(str, meta["test_filenames"]))
+            mask[:] = [name in listed for name in posed.cameras.names]
+        elif holdout_every and n > 1:
+            mask[holdout_every // 2 :: holdout_every] = True
         train, test = _split(posed, ~mask), _split(posed, mask)
         path = single
         all_cameras, test_indices = posed.cameras, np.flatnonzero(mask)

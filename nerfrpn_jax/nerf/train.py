@@ -102,7 +102,9 @@ def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
     )
 
 
+@functools.partial(jax.jit, static_argnums=(1, 2))
 def init_state(key, field_config: field_lib.FieldConfig, config: TrainConfig) -> TrainState:
+    """Fresh parameters and optimizer state (one compiled call, not hundreds of small ones)."""
     params = field_lib.init_field(key, field_config)
     return TrainState(jnp.zeros((), jnp.int32), params, make_optimizer(config).init(params))
 
