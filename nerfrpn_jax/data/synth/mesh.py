@@ -1,10 +1,10 @@
 """The triangulated room and first-hit ray casting with Embree.
 
 The mesh is a `trimesh.Trimesh`; rays are cast with Embree through embreex (the backend of
-`trimesh.ray.ray_pyembree`), called directly because trimesh's wrapper re-normalises and
-re-converts every batch (about 3x slower here). Embree works in float32, so vertices and
-origins are shifted to the mesh's lower corner first (metre-scale rooms keep ~1e-6 m
-precision). Embree reports the first triangle hit; the hit distance is then recomputed in
+`trimesh.ray.ray_pyembree`), called directly to skip the wrapper's per-call re-normalising
+and float64 round trips (experiments/bench_synth.py compares both). Embree works in
+float32, so vertices and origins are shifted to the mesh's lower corner first (metre-scale
+rooms keep ~1e-6 m precision). Embree reports the first triangle hit; the hit distance is then recomputed in
 float64 as the ray/plane intersection with that triangle (exact for the mesh).
 """
 
