@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from nerfrpn_jax.models import anchor_targets as at
+from nerfrpn_jax.models import detector, fcos_head, padding
 from nerfrpn_jax.models import anchors as an
 from nerfrpn_jax.models import fcos_targets as ft
 from nerfrpn_jax.models import losses
@@ -134,20 +135,53 @@ def test_anchor_loss_gradients_finite_with_no_gt_and_padding(anchor_case):
 
 
 # ----------------------------------------------------------------------------------------
-# FCOS objective (one compiled value-and-grad shared by the tests below)
+# FCOS objective, through the detector's `head_loss` on synthetic head outputs (one compiled
+# value-and-grad shared by the tests below; the rotated-IoU gradient is slow to compile).
 
 FCOS_SHAPES = [(8, 8, 4), (4, 4, 2), (2, 2, 1), (1, 1, 1)]
 _LOCS, _STRIDES, _RANGES = ft.pyramid_locations(FCOS_SHAPES, STRIDES)
 _N = _LOCS.shape[0]
+_DET = detector.build_detector(head="fcos", width=16)
 
 
-def _fcos_objective(outputs, valid, gt, mask):
-    targets = ft.fcos_targets(_LOCS, _STRIDES, _RANGES, valid, gt, mask)
-    total, parts = losses.fcos_loss(*outputs, valid, targets)
-    return total, (parts, targets)
+def _split_levels(flat, tail=()):
+    out, start = [], 0
+    for shape in FCOS_SHAPES:
+        size = int(np.prod(shape))
+        out.append(flat[:, start:start + size].reshape((flat.shape[0],) + shape + tail))
+        start += size
+    return out
+
+
+def _voxel_mask(cells):
+    """(B, 8, 8, 4) level-0 cell validity -> (B, 32, 32, 16) voxel mask."""
+    for axis in (1, 2, 3):
+        cells = jnp.repeat(cells, 4, axis=axis)
+    return cells
+
+
+def _fcos_objective(outputs, cells, gt, mask):
+    cls, box, ctr = outputs
+    levels = [{"cls_logits": c, "box": b, "centerness_logits": t} for c, b, t in
+              zip(_split_levels(cls), _split_levels(box, (8,)), _split_levels(ctr))]
+    batch = {"mask": _voxel_mask(cells), "boxes": gt, "box_mask": mask}
+    total, parts = detector.head_loss(_DET, levels, batch, jax.random.key(0))
+    valid = _flat_valid(batch["mask"])
+    return total, (parts, ft.fcos_targets(_LOCS, _STRIDES, _RANGES, valid, gt, mask))
+
+
+def _flat_valid(voxel_mask):
+    return fcos_head.flatten_valid([padding.downsample_mask(voxel_mask, s) for s in STRIDES])
 
 
 _fcos_vg = jax.jit(jax.value_and_grad(_fcos_objective, has_aux=True))
+
+
+def _cells(padded=False):
+    cells = np.ones((2, 8, 8, 4), bool)
+    if padded:
+        cells[:, 4:] = False  # the scenes end at x = 16 voxels
+    return cells
 
 
 def _fcos_gt():
@@ -169,9 +203,9 @@ def _fcos_outputs(rng):
 def test_fcos_loss_values():
     rng = np.random.default_rng(2)
     gt, mask = _fcos_gt()
-    valid = np.ones((2, _N), bool)
+    cells = _cells()
     outputs = _fcos_outputs(rng)
-    (total, (parts, targets)), _ = _fcos_vg(outputs, valid, gt, mask)
+    (total, (parts, targets)), _ = _fcos_vg(outputs, cells, gt, mask)
     pos = np.asarray(targets["labels"])
     assert pos.sum() > 5
     x = np.asarray(outputs[0], np.float64)
@@ -185,7 +219,7 @@ def test_fcos_loss_values():
     assert float(total) == pytest.approx(float(parts["cls"] + parts["box"] + parts["centerness"]), rel=1e-6)
     # Perfect box outputs: the regression term vanishes.
     perfect = (outputs[0], jnp.where(pos[..., None], targets["box"], outputs[1]), outputs[2])
-    (_, (parts, _)), _ = _fcos_vg(perfect, valid, gt, mask)
+    (_, (parts, _)), _ = _fcos_vg(perfect, cells, gt, mask)
     assert float(parts["box"]) == pytest.approx(0.0, abs=1e-4)
 
 
@@ -193,16 +227,17 @@ def test_fcos_loss_values():
 def test_fcos_loss_gradients_finite(case):
     rng = np.random.default_rng(3)
     gt, mask = _fcos_gt()
-    valid = np.ones((2, _N), bool)
-    if case == "padded_voxels":
-        valid[:, np.asarray(_LOCS)[:, 0] > 14] = False
-    else:
+    cells = _cells(padded=case == "padded_voxels")
+    if case == "no_gt":
         mask[:] = False
+    valid = np.asarray(_flat_valid(_voxel_mask(cells)))
     outputs = _fcos_outputs(rng)
-    (total, (parts, targets)), grads = _fcos_vg(outputs, valid, gt, mask)
+    (total, (parts, targets)), grads = _fcos_vg(outputs, cells, gt, mask)
     assert np.isfinite(float(total)) and all(bool(jnp.isfinite(g).all()) for g in grads)
     if case == "no_gt":
         assert not np.asarray(targets["labels"]).any() and float(parts["box"]) == 0.0
+    else:
+        assert (~valid).sum() > 100 and np.asarray(targets["labels"]).any()
     # Padded locations contribute nothing.
     assert float(jnp.abs(grads[0][~valid]).max(initial=0.0)) == 0.0
     assert float(jnp.abs(grads[1][~valid]).max(initial=0.0)) == 0.0
