@@ -28,6 +28,7 @@ axis), or an explicit ``((lo, hi),) * 3``.
 
 from __future__ import annotations
 
+import functools
 from typing import Any, Callable, Sequence, Union
 
 import flax.linen as nn
@@ -103,87 +104,109 @@ def choose_lowering(
     return "lax"
 
 
-def _pad_spatial(x: jax.Array, pads: Sequence[tuple[int, int]]) -> jax.Array:
-    return jnp.pad(x, ((0, 0), *pads, (0, 0)))
-
-
 def _out_size(n: int, k: int, s: int) -> int:
     return (n - k) // s + 1
 
 
-def _conv_lax(x, kernel, strides, pads):
-    return lax.conv_general_dilated(x, kernel, strides, pads, dimension_numbers=_DIMS_3D)
-
-
-def _conv_2d(x, kernel, strides, pads):
+def _valid_conv2d(xp, kernel, strides):
+    """``kd`` 2D convolutions over (h, w) with the (strided) depth slices folded into the batch."""
     kd = kernel.shape[0]
-    x = jnp.pad(x, ((0, 0), pads[0], (0, 0), (0, 0), (0, 0)))
-    b, d, h, w, c = x.shape
+    b, d, h, w, c = xp.shape
     d_out = _out_size(d, kd, strides[0])
     y = None
     for i in range(kd):
-        xs = lax.slice_in_dim(x, i, i + strides[0] * (d_out - 1) + 1, stride=strides[0], axis=1)
-        z = lax.conv_general_dilated(
-            xs.reshape(b * d_out, h, w, c), kernel[i], strides[1:], pads[1:],
-            dimension_numbers=_DIMS_2D)
+        xs = lax.slice_in_dim(xp, i, i + strides[0] * (d_out - 1) + 1, stride=strides[0], axis=1)
+        z = lax.conv_general_dilated(xs.reshape(b * d_out, h, w, c), kernel[i], strides[1:],
+                                     "VALID", dimension_numbers=_DIMS_2D)
         y = z if y is None else y + z
     return y.reshape(b, d_out, *y.shape[1:])
 
 
-@jax.custom_vjp
-def _dot_bf16(a: jax.Array, b: jax.Array) -> jax.Array:
-    """``a (..., K) @ b (K, N)``, both bf16, with f32 accumulation and an f32 result.
-
-    Its backward pass keeps the AMX path: the f32 cotangent is cast to bf16 and both
-    products accumulate in f32 (plain autodiff would multiply f32 by bf16 in f32).
-    """
-    return lax.dot_general(a, b, (((a.ndim - 1,), (0,)), ((), ())),
-                           preferred_element_type=jnp.float32)
-
-
-def _dot_bf16_fwd(a, b):
-    return _dot_bf16(a, b), (a, b)
-
-
-def _dot_bf16_bwd(res, g):
-    a, b = res
-    g16 = g.astype(jnp.bfloat16)
-    # da = g @ b^T; db = a^T @ g contracting every leading axis.
-    da = lax.dot_general(g16, b, (((g.ndim - 1,), (1,)), ((), ())),
-                         preferred_element_type=jnp.float32)
-    lead = tuple(range(a.ndim - 1))
-    db = lax.dot_general(a, g16, ((lead, lead), ((), ())), preferred_element_type=jnp.float32)
-    return da.astype(a.dtype), db.astype(b.dtype)
-
-
-_dot_bf16.defvjp(_dot_bf16_fwd, _dot_bf16_bwd)
-
-
-def _dot_f32(a, b):
-    return lax.dot_general(a, b, (((a.ndim - 1,), (0,)), ((), ())))
-
-
-def _conv_im2col(x, kernel, strides, pads, dot):
-    kd, kh, kw, c_in, c_out = kernel.shape
-    if dot is _dot_bf16:  # gather the patches at half the memory traffic
-        x, kernel = x.astype(jnp.bfloat16), kernel.astype(jnp.bfloat16)
-    x = _pad_spatial(x, pads)
-    b, d, h, w, _ = x.shape
-    d_out, h_out, w_out = (_out_size(n, k, s) for n, k, s in zip((d, h, w), kernel.shape[:3], strides))
+def _patches_hw(xp, kh, kw, strides_hw, out_hw):
+    """(h, w) patches of ``xp (B, D, H, W, C)``: ``(B, D, h_out, w_out, kh * kw * C)``, (j, l, c) order."""
+    b, d, _, _, c = xp.shape
+    (sh, sw), (h_out, w_out) = strides_hw, out_hw
     cols = [
-        lax.slice(x, (0, 0, j, l, 0),
-                  (b, d, j + strides[1] * (h_out - 1) + 1, l + strides[2] * (w_out - 1) + 1, c_in),
-                  (1, 1, strides[1], strides[2], 1))
+        lax.slice(xp, (0, 0, j, l, 0), (b, d, j + sh * (h_out - 1) + 1, l + sw * (w_out - 1) + 1, c),
+                  (1, 1, sh, sw, 1))
         for j in range(kh) for l in range(kw)
     ]
-    patches = cols[0] if len(cols) == 1 else jnp.concatenate(cols, axis=-1)
+    return cols[0] if len(cols) == 1 else jnp.concatenate(cols, axis=-1)
+
+
+def _valid_im2col(xp, kernel, strides):
+    """(h, w) patches, then one dot per depth offset, summed; f32 accumulation."""
+    kd, kh, kw, c_in, c_out = kernel.shape
+    d_out, h_out, w_out = (_out_size(n, k, s) for n, k, s in zip(xp.shape[1:4], kernel.shape[:3], strides))
+    patches = _patches_hw(xp, kh, kw, strides[1:], (h_out, w_out))
     kernel = kernel.reshape(kd, kh * kw * c_in, c_out)
     y = None
     for i in range(kd):
         p = lax.slice_in_dim(patches, i, i + strides[0] * (d_out - 1) + 1, stride=strides[0], axis=1)
-        z = dot(p, kernel[i])
+        z = lax.dot_general(p, kernel[i], (((4,), (0,)), ((), ())), preferred_element_type=jnp.float32)
         y = z if y is None else y + z
     return y
+
+
+def _kernel_grad_dots(xp, g, kernel_shape, strides):
+    """d(loss)/d(kernel) of a VALID conv as dots of (h, w) patches with the cotangent ``g``."""
+    kd, kh, kw, c_in, c_out = kernel_shape
+    d_out, h_out, w_out = g.shape[1:4]
+    patches = _patches_hw(xp, kh, kw, strides[1:], (h_out, w_out))
+    grads = []
+    for i in range(kd):
+        p = lax.slice_in_dim(patches, i, i + strides[0] * (d_out - 1) + 1, stride=strides[0], axis=1)
+        grads.append(lax.dot_general(p, g, (((0, 1, 2, 3), (0, 1, 2, 3)), ((), ())),
+                                     preferred_element_type=jnp.float32))
+    return jnp.stack(grads).reshape(kernel_shape)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
+def _conv_im2col(x, kernel, strides, pads, lowering):
+    """Convolution by an im2col lowering whose backward pass uses im2col too.
+
+    The input gradient is the VALID convolution of the dilated, padded cotangent with the
+    flipped, in/out-swapped kernel (same lowering); the kernel gradient is dots of (h, w)
+    patches of the input with the cotangent. Only ``x`` and ``kernel`` are saved for the
+    backward pass (bf16 copies for ``"im2col_bf16"``), never the 9x larger patches.
+    """
+    return _conv_im2col_fwd(x, kernel, strides, pads, lowering)[0]
+
+
+def _operands(x, kernel, lowering):
+    if lowering == "im2col_bf16":
+        return x.astype(jnp.bfloat16), kernel.astype(jnp.bfloat16)
+    return x, kernel
+
+
+def _conv_im2col_fwd(x, kernel, strides, pads, lowering):
+    xo, ko = _operands(x, kernel, lowering)
+    y = _valid_im2col(jnp.pad(xo, ((0, 0), *pads, (0, 0))), ko, strides)
+    out_dtype = jnp.result_type(x.dtype, kernel.dtype)
+    # zero-size arrays carry the primal dtypes to the backward pass
+    return y.astype(out_dtype), (xo, ko, jnp.zeros((0,), x.dtype), jnp.zeros((0,), kernel.dtype))
+
+
+def _conv_im2col_bwd(strides, pads, lowering, res, g):
+    xo, ko, x_tag, k_tag = res
+    g = g.astype(xo.dtype)
+    ksize = ko.shape[:3]
+    # Input gradient: dilate g by the strides, pad by K - 1 (+ the rows the forward's floor dropped).
+    padded = [n + lo + hi for n, (lo, hi) in zip(xo.shape[1:4], pads)]
+    extra = [n - (o - 1) * s - k for n, o, s, k in zip(padded, g.shape[1:4], strides, ksize)]
+    g_dil = lax.pad(g, jnp.zeros((), g.dtype),
+                    [(0, 0, 0)] + [(k - 1, k - 1 + e, s - 1) for k, e, s in zip(ksize, extra, strides)]
+                    + [(0, 0, 0)])
+    k_flip = jnp.swapaxes(ko[::-1, ::-1, ::-1], 3, 4)
+    dxp = _valid_im2col(g_dil, k_flip, (1, 1, 1))
+    dx = lax.slice(dxp, (0, pads[0][0], pads[1][0], pads[2][0], 0),
+                   (dxp.shape[0], pads[0][0] + xo.shape[1], pads[1][0] + xo.shape[2],
+                    pads[2][0] + xo.shape[3], dxp.shape[4]))
+    dk = _kernel_grad_dots(jnp.pad(xo, ((0, 0), *pads, (0, 0))), g, ko.shape, strides)
+    return dx.astype(x_tag.dtype), dk.astype(k_tag.dtype)
+
+
+_conv_im2col.defvjp(_conv_im2col_fwd, _conv_im2col_bwd)
 
 
 def conv3d(
@@ -221,13 +244,11 @@ def conv3d(
                              f"smaller than the kernel size {k}")
     if lowering == "auto":
         lowering = choose_lowering(x.shape[-1], ksize, strides, mixed_precision=mixed_precision)
-    out_dtype = jnp.result_type(x.dtype, kernel.dtype)
     if lowering == "lax":
-        return _conv_lax(x, kernel, strides, pads)
-    if lowering == "conv2d":
-        return _conv_2d(x, kernel, strides, pads)
-    dot = _dot_bf16 if lowering == "im2col_bf16" else _dot_f32
-    return _conv_im2col(x, kernel, strides, pads, dot).astype(out_dtype)
+        return lax.conv_general_dilated(x, kernel, strides, pads, dimension_numbers=_DIMS_3D)
+    if lowering == "conv2d":  # plain autodiff: XLA's 2D conv backward is fast at few channels
+        return _valid_conv2d(jnp.pad(x, ((0, 0), *pads, (0, 0))), kernel, strides)
+    return _conv_im2col(x, kernel, strides, pads, lowering)
 
 
 class Conv3D(nn.Module):

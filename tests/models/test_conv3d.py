@@ -1,0 +1,140 @@
+"""Conv3D / conv3d: every lowering against lax (forward and gradients), lax against float64 numpy."""
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from nerfrpn_jax.models.conv3d import LOWERINGS, Conv3D, choose_lowering, conv3d, resolve_padding
+
+# (input shape (B, D, H, W, C_in), kernel (kd, kh, kw), C_out, strides, padding): non-cubic
+# grids, even and odd sizes, 1/3/4/7 kernels, mixed strides, explicit asymmetric padding.
+CASES = [
+    ((2, 9, 7, 6, 5), (3, 3, 3), 6, (1, 1, 1), "SAME"),
+    ((1, 10, 9, 8, 3), (3, 3, 3), 4, (2, 1, 2), "SAME"),
+    ((1, 9, 8, 7, 4), (5, 5, 5), 5, (2, 2, 2), 2),
+    ((1, 8, 12, 4, 4), (4, 4, 4), 3, (4, 4, 4), "VALID"),
+    ((1, 6, 5, 7, 4), (1, 1, 1), 6, (1, 1, 1), "SAME"),
+    ((1, 7, 6, 5, 3), (3, 2, 1), 4, (1, 2, 3), ((1, 2), (0, 1), (2, 0))),
+]
+F32_LOWERINGS = ("conv2d", "im2col")
+
+
+def _rel(a, b):
+    return float(jnp.linalg.norm(a - b) / jnp.linalg.norm(b))
+
+
+def _numpy_conv(x, k, strides, pads):
+    """Float64 direct cross-correlation, the oracle for lax's padding and stride semantics."""
+    x = np.pad(np.asarray(x, np.float64), [(0, 0), *pads, (0, 0)])
+    k = np.asarray(k, np.float64)
+    kd, kh, kw = k.shape[:3]
+    out = [(n - kk) // s + 1 for n, kk, s in zip(x.shape[1:4], k.shape[:3], strides)]
+    y = np.zeros((x.shape[0], *out, k.shape[-1]))
+    for i in range(kd):
+        for j in range(kh):
+            for l in range(kw):
+                patch = x[:, i:i + strides[0] * (out[0] - 1) + 1:strides[0],
+                          j:j + strides[1] * (out[1] - 1) + 1:strides[1],
+                          l:l + strides[2] * (out[2] - 1) + 1:strides[2]]
+                y += patch @ k[i, j, l]
+    return y
+
+
+def _case_arrays(case, seed=0):
+    shape, ksize, c_out, strides, padding = case
+    kx, kk, kr = jax.random.split(jax.random.key(seed), 3)
+    x = jax.random.normal(kx, shape)
+    k = jax.random.normal(kk, ksize + (shape[-1], c_out)) / np.sqrt(np.prod(ksize) * shape[-1])
+    return x, k
+
+
+def _all_cases(lowering):
+    """Per case: (x, k, y, r, (dx, dk)) for the loss sum(r * y), all cases in one jit."""
+    inputs = [_case_arrays(case) for case in CASES]
+
+    @jax.jit
+    def run(inputs):
+        out = []
+        for case, (x, k) in zip(CASES, inputs):
+            _, _, _, strides, padding = case
+            y, vjp = jax.vjp(lambda x, k: conv3d(x, k, strides, padding, lowering), x, k)
+            r = jax.random.normal(jax.random.key(7), y.shape)
+            out.append((x, k, y, r, vjp(r)))
+        return out
+
+    return run(inputs)
+
+
+@pytest.fixture(scope="module")
+def lax_results():
+    return _all_cases("lax")
+
+
+@pytest.mark.parametrize("index", range(len(CASES)))
+def test_lax_matches_float64_numpy(index, lax_results):
+    shape, ksize, _, strides, padding = CASES[index]
+    x, k, y, _, _ = lax_results[index]
+    pads = resolve_padding(padding, shape[1:4], ksize, strides)
+    np.testing.assert_allclose(y, _numpy_conv(x, k, strides, pads), rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("lowering", F32_LOWERINGS + ("im2col_bf16",))
+def test_lowering_matches_lax_forward_and_gradient(lowering, lax_results):
+    # f32 lowerings to 1e-4 relative; bf16 operands (8-bit mantissa) to 1e-2.
+    tol = 1e-2 if lowering == "im2col_bf16" else 1e-4
+    for case, ref, got in zip(CASES, lax_results, _all_cases(lowering)):
+        y_ref, (dx_ref, dk_ref) = ref[2], ref[4]
+        y, (dx, dk) = got[2], got[4]
+        assert y.shape == y_ref.shape and y.dtype == jnp.float32
+        assert dx.dtype == jnp.float32 and dk.dtype == jnp.float32
+        for got, want in ((y, y_ref), (dx, dx_ref), (dk, dk_ref)):
+            assert _rel(got, want) < tol, (case, lowering, _rel(got, want))
+
+
+def test_lowerings_jit_and_second_use_agree():
+    x, k = _case_arrays(CASES[0], seed=3)
+    ref = conv3d(x, k, 1, "SAME", "lax")
+    for lowering in F32_LOWERINGS:
+        got = jax.jit(lambda x, k: conv3d(x, k, 1, "SAME", lowering))(x, k)
+        assert _rel(got, ref) < 1e-4
+
+
+def test_module_matches_flax_conv_and_has_its_params():
+    x = jax.random.normal(jax.random.key(1), (1, 6, 5, 4, 3))
+    ours = Conv3D(7, (3, 3, 3), (1, 2, 1), "SAME", lowering="im2col")
+    theirs = nn.Conv(7, (3, 3, 3), (1, 2, 1), "SAME")
+    params = jax.jit(ours.init)(jax.random.key(0), x)
+    shapes = jax.tree.map(jnp.shape, params)
+    assert shapes == jax.tree.map(jnp.shape, theirs.init(jax.random.key(0), x))
+    assert shapes == {"params": {"kernel": (3, 3, 3, 3, 7), "bias": (7,)}}
+    params = jax.tree.map(lambda p: jax.random.normal(jax.random.key(2), p.shape), params)
+    assert _rel(jax.jit(ours.apply)(params, x), jax.jit(theirs.apply)(params, x)) < 1e-5
+    no_bias = jax.eval_shape(Conv3D(7, 1, use_bias=False).init, jax.random.key(0), x)
+    assert jax.tree.map(lambda p: p.shape, no_bias) == {"params": {"kernel": (1, 1, 1, 3, 7)}}
+
+
+def test_auto_rule():
+    assert choose_lowering(256, (3, 3, 3), (1, 1, 1), backend="gpu") == "lax"
+    assert choose_lowering(256, (3, 3, 3), (1, 1, 1), mixed_precision=True, backend="gpu") == "lax"
+    for c in (4, 16, 64, 256, 512):
+        for strides in ((1, 1, 1), (2, 2, 2)):
+            # mixed precision is never chosen unless asked for
+            assert choose_lowering(c, (3, 3, 3), strides, backend="cpu") != "im2col_bf16"
+    assert choose_lowering(256, (3, 3, 3), (1, 1, 1), mixed_precision=True, backend="cpu") == "im2col_bf16"
+
+
+def test_bad_input_raises():
+    x = jnp.zeros((1, 4, 4, 4, 3))
+    with pytest.raises(ValueError, match="channels"):
+        conv3d(x, jnp.zeros((3, 3, 3, 2, 4)))
+    with pytest.raises(ValueError, match="lowering"):
+        conv3d(x, jnp.zeros((3, 3, 3, 3, 4)), lowering="winograd")
+    with pytest.raises(ValueError, match="smaller than the kernel"):
+        conv3d(x, jnp.zeros((7, 7, 7, 3, 4)), padding="VALID")
+    with pytest.raises(ValueError, match="expected x"):
+        conv3d(jnp.zeros((4, 4, 4, 3)), jnp.zeros((3, 3, 3, 3, 4)))
+    with pytest.raises(ValueError, match="padding"):
+        conv3d(x, jnp.zeros((3, 3, 3, 3, 4)), padding="FULL")
+    assert set(LOWERINGS) == {"auto", "lax", "conv2d", "im2col", "im2col_bf16"}
