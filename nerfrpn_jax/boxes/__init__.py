@@ -26,3 +26,4 @@ from nerfrpn_jax.boxes.iou import (
     rotated_iou_3d_elementwise,
     rotated_overlap_3d,
 )
+from nerfrpn_jax.boxes.nms import batched_nms_3d, nms_3d

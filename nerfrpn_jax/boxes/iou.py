@@ -25,104 +25,161 @@ Units: any consistent frame (voxels for detection). Boxes follow `convention`.
 
 from __future__ import annotations
 
-import functools
-
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from nerfrpn_jax.boxes import convention as cv
 
 _PARALLEL_TOL = 1e-5  # |sin(angle)| under which two edges count as parallel
 _ON_LINE_TOL = 1e-5  # distance, relative to the pair's largest side, that counts as "on the line"
 _ROW_CHUNK = 256  # rows of the pairwise matrix computed per step (bounds memory)
+_SIGN_W = np.array([-1.0, 1.0, 1.0, -1.0], np.float32)  # CCW corner signs in the local frame
+_SIGN_L = np.array([-1.0, -1.0, 1.0, 1.0], np.float32)
 
 
 def _cross(ax, ay, bx, by):
     return ax * by - ay * bx
 
 
-def _corners_rel(boxes, origin_xy):
-    """BEV corners of `boxes` relative to `origin_xy`: list of 4 (x, y) pairs of (...) arrays."""
+def _corner_offsets(boxes):
+    """BEV corners relative to each box's own centre, CCW: (x, y), each (4, ...).
+
+    Computed once per box (the trigonometry), then combined per pair. The corner axis
+    leads so that the big batch axis stays the minor, vectorised one."""
     c, s = jnp.cos(boxes[..., cv.THETA]), jnp.sin(boxes[..., cv.THETA])
-    hw, hl = 0.5 * boxes[..., cv.W], 0.5 * boxes[..., cv.L]
-    cx = boxes[..., cv.X] - origin_xy[..., 0]
-    cy = boxes[..., cv.Y] - origin_xy[..., 1]
-    corners = []
-    for sw, sl in ((-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0)):  # CCW
-        corners.append((cx + sw * hw * c - sl * hl * s, cy + sw * hw * s + sl * hl * c))
-    return corners
+    shape = (4,) + (1,) * (boxes.ndim - 1)
+    hw = 0.5 * boxes[..., cv.W] * _SIGN_W.reshape(shape)
+    hl = 0.5 * boxes[..., cv.L] * _SIGN_L.reshape(shape)
+    return hw * c - hl * s, hw * s + hl * c
 
 
-def _bev_intersection_area(a, b):
-    """Exact BEV intersection area of broadcastable (..., 7) boxes -> (...)."""
-    origin = a[..., :2]
-    pa = _corners_rel(a, origin)
-    pb = _corners_rel(b, origin)
+def _to_batch(x, ndim):
+    """(4, *s) -> (4, 1, ..., 1, *s) with `ndim` batch axes, for broadcasting."""
+    return x.reshape((x.shape[0],) + (1,) * (ndim - (x.ndim - 1)) + x.shape[1:])
+
+
+def _pair_terms(px, py, dx, dy, qx, qy, ex, ey, on_line2):
+    """Clipping terms of A's edge p + t d against B's edge q + u e (any broadcast shapes).
+
+    Returns (t, u, cx, cy, enter, leave, out_a, out_b): the crossing point (cx, cy) of the
+    two edge lines, its parameters t on A's edge and u on B's edge, whether B's half-plane
+    bounds A's edge from below (enter) or above (leave) (B's edge sees A's plane the other
+    way round), and whether the edges are parallel with A's edge outside B's plane (out_a) or
+    B's edge outside A's plane (out_b). A's copy of a shared edge counts; B's does not.
+    """
+    pqx, pqy = px - qx, py - qy
+    s_a = _cross(ex, ey, pqx, pqy)  # p against B's plane (>= 0 inside)
+    s_b = -_cross(dx, dy, pqx, pqy)  # q against A's plane
+    slope = _cross(ex, ey, dx, dy)
+    dd = dx * dx + dy * dy
+    ee = ex * ex + ey * ey
+    parallel = slope * slope <= (_PARALLEL_TOL**2) * ee * dd
+    t = -s_a / jnp.where(parallel, 1.0, slope)
+    cx, cy = px + t * dx, py + t * dy  # shared by both clipped edges
+    u = ((cx - qx) * ex + (cy - qy) * ey) / jnp.where(ee > 0, ee, 1.0)
+    inside_a = (s_a >= 0) | (s_a * s_a <= on_line2 * ee)
+    on_b_line = s_b * s_b <= on_line2 * dd
+    same_dir = dx * ex + dy * ey > 0
+    inside_b = jnp.where(same_dir, (s_b > 0) & ~on_b_line, (s_b >= 0) | on_b_line)
+    enter, leave = ~parallel & (slope > 0), ~parallel & (slope < 0)
+    return t, u, cx, cy, enter, leave, parallel & ~inside_a, parallel & ~inside_b
+
+
+class _Clip:
+    """Running Cyrus-Beck state of one batch of edges p + t d, t in [0, 1]."""
+
+    def __init__(self, px, py, dx, dy):
+        self.t_lo, self.t_hi = jnp.zeros_like(px), jnp.ones_like(px)
+        self.first = (px, py)
+        self.last = (px + dx, py + dy)
+        self.empty = jnp.zeros(px.shape, bool)
+
+    def update(self, t, cx, cy, lower, upper, outside):
+        take_lo = lower & (t > self.t_lo)
+        take_hi = upper & (t < self.t_hi)
+        self.t_lo = jnp.where(take_lo, t, self.t_lo)
+        self.t_hi = jnp.where(take_hi, t, self.t_hi)
+        self.first = tuple(jnp.where(take_lo, c, f) for c, f in zip((cx, cy), self.first))
+        self.last = tuple(jnp.where(take_hi, c, f) for c, f in zip((cx, cy), self.last))
+        self.empty = self.empty | outside
+
+    def twice_area(self):
+        """cross(first, last) of the clipped edge, 0 where nothing is left."""
+        keep = ~self.empty & (self.t_hi > self.t_lo)
+        return jnp.where(keep, _cross(*self.first, *self.last), 0.0)
+
+
+def _relative_corners(a, b, offsets_a, offsets_b):
+    """Both boxes' corners relative to A's centre: ax, ay, bx, by, each (4, *batch)."""
+    batch = jnp.broadcast_shapes(a.shape[:-1], b.shape[:-1])
+    nd = len(batch)
+    oax, oay = _corner_offsets(a) if offsets_a is None else offsets_a
+    obx, oby = _corner_offsets(b) if offsets_b is None else offsets_b
+    ax, ay = _to_batch(oax, nd), _to_batch(oay, nd)
+    bx = _to_batch(obx, nd) + (b[..., cv.X] - a[..., cv.X])
+    by = _to_batch(oby, nd) + (b[..., cv.Y] - a[..., cv.Y])
+    return tuple(jnp.broadcast_to(v, (4,) + batch) for v in (ax, ay, bx, by))
+
+
+def _finish_area(twice, a, b):
+    area_a = a[..., cv.W] * a[..., cv.L]
+    area_b = b[..., cv.W] * b[..., cv.L]
+    area = jnp.clip(0.5 * twice, 0.0, jnp.minimum(area_a, area_b))
+    return jnp.where((area_a > 0) & (area_b > 0), area, 0.0)
+
+
+def _on_line2(a, b):
     scale = jnp.maximum(
         jnp.maximum(a[..., cv.W], a[..., cv.L]), jnp.maximum(b[..., cv.W], b[..., cv.L])
     )
-    on_line2 = (_ON_LINE_TOL * scale) ** 2
-    shape = jnp.broadcast_shapes(a.shape[:-1], b.shape[:-1])
-    zeros = jnp.zeros(shape, a.dtype)
-    ones = jnp.ones(shape, a.dtype)
+    return (_ON_LINE_TOL * scale) ** 2
 
-    def edge(poly, i):
-        (x0, y0), (x1, y1) = poly[i], poly[(i + 1) % 4]
-        return x0, y0, x1 - x0, y1 - y0
 
-    # Running clip state per edge: [t_lo, point_lo, t_hi, point_hi, empty].
-    state_a = []
-    for i in range(4):
-        px, py, dx, dy = edge(pa, i)
-        state_a.append([zeros, (px + zeros, py + zeros), ones, pa[(i + 1) % 4], zeros > 1])
-    state_b = []
-    for k in range(4):
-        qx, qy, ex, ey = edge(pb, k)
-        state_b.append([zeros, (qx + zeros, qy + zeros), ones, pb[(k + 1) % 4], zeros > 1])
+def _area_unrolled(a, b, offsets_a, offsets_b):
+    """The 16 edge pairs written out on (*batch) arrays: XLA fuses it into one fast loop."""
+    ax, ay, bx, by = _relative_corners(a, b, offsets_a, offsets_b)
+    on_line2 = _on_line2(a, b)
+    edges_a = [(ax[i], ay[i], ax[(i + 1) % 4] - ax[i], ay[(i + 1) % 4] - ay[i]) for i in range(4)]
+    edges_b = [(bx[k], by[k], bx[(k + 1) % 4] - bx[k], by[(k + 1) % 4] - by[k]) for k in range(4)]
+    clip_a = [_Clip(*e) for e in edges_a]
+    clip_b = [_Clip(*e) for e in edges_b]
+    for i, ea in enumerate(edges_a):
+        for k, eb in enumerate(edges_b):
+            t, u, cx, cy, enter, leave, out_a, out_b = _pair_terms(*ea, *eb, on_line2)
+            clip_a[i].update(t, cx, cy, enter, leave, out_a)
+            clip_b[k].update(u, cx, cy, leave, enter, out_b)
+    return _finish_area(sum(c.twice_area() for c in clip_a + clip_b), a, b)
 
-    def update(st, t, point, slope, parallel, inside_parallel):
-        lower = ~parallel & (slope > 0)  # entering: the crossing bounds t from below
-        upper = ~parallel & (slope < 0)
-        take_lo = lower & (t > st[0])
-        take_hi = upper & (t < st[2])
-        st[0] = jnp.where(take_lo, t, st[0])
-        st[1] = (jnp.where(take_lo, point[0], st[1][0]), jnp.where(take_lo, point[1], st[1][1]))
-        st[2] = jnp.where(take_hi, t, st[2])
-        st[3] = (jnp.where(take_hi, point[0], st[3][0]), jnp.where(take_hi, point[1], st[3][1]))
-        st[4] = st[4] | (parallel & ~inside_parallel)
 
-    for i in range(4):
-        px, py, dx, dy = edge(pa, i)
-        dd = dx * dx + dy * dy
-        for k in range(4):
-            qx, qy, ex, ey = edge(pb, k)
-            ee = ex * ex + ey * ey
-            # A's edge p + t d against B's half-plane cross(e, . - q) >= 0 (inside = left).
-            s_a = _cross(ex, ey, px - qx, py - qy)
-            slope_a = _cross(ex, ey, dx, dy)
-            # B's edge q + u e against A's half-plane cross(d, . - p) >= 0.
-            s_b = _cross(dx, dy, qx - px, qy - py)
-            parallel = slope_a * slope_a <= (_PARALLEL_TOL**2) * ee * dd
-            safe_slope = jnp.where(parallel, 1.0, slope_a)
-            t = -s_a / safe_slope
-            cross_pt = (px + t * dx, py + t * dy)  # shared by both clipped edges
-            u = ((cross_pt[0] - qx) * ex + (cross_pt[1] - qy) * ey) / jnp.where(ee > 0, ee, 1.0)
-            inside_a = (s_a >= 0) | (s_a * s_a <= on_line2 * ee)
-            same_dir = dx * ex + dy * ey > 0
-            on_b_line = s_b * s_b <= on_line2 * dd
-            inside_b = jnp.where(same_dir, (s_b > 0) & ~on_b_line, (s_b >= 0) | on_b_line)
-            update(state_a[i], t, cross_pt, slope_a, parallel, inside_a)
-            update(state_b[k], u, cross_pt, -slope_a, parallel, inside_b)
+def _area_arrays(a, b, offsets_a, offsets_b):
+    """The same formula on (4[i], 4[k], *batch) arrays: its derivative compiles quickly."""
+    ax, ay, bx, by = _relative_corners(a, b, offsets_a, offsets_b)
+    edge = lambda x, y: (x, y, jnp.roll(x, -1, 0) - x, jnp.roll(y, -1, 0) - y)
+    ea, eb = edge(ax, ay), edge(bx, by)
+    t, u, cx, cy, enter, leave, out_a, out_b = _pair_terms(
+        *(v[:, None] for v in ea), *(v[None] for v in eb), _on_line2(a, b)
+    )
+    clip_a, clip_b = _Clip(*ea), _Clip(*eb)
+    for k in range(4):  # A's edges against B's planes, B's edges against A's planes
+        clip_a.update(t[:, k], cx[:, k], cy[:, k], enter[:, k], leave[:, k], out_a[:, k])
+        clip_b.update(u[k], cx[k], cy[k], leave[k], enter[k], out_b[k])
+    return _finish_area(jnp.sum(clip_a.twice_area(), 0) + jnp.sum(clip_b.twice_area(), 0), a, b)
 
-    area = zeros
-    for st in state_a + state_b:
-        valid = ~st[4] & (st[2] > st[0])
-        contrib = 0.5 * _cross(st[1][0], st[1][1], st[3][0], st[3][1])
-        area = area + jnp.where(valid, contrib, 0.0)
-    area_a = a[..., cv.W] * a[..., cv.L]
-    area_b = b[..., cv.W] * b[..., cv.L]
-    area = jnp.clip(area, 0.0, jnp.minimum(area_a, area_b))
-    return jnp.where((area_a > 0) & (area_b > 0), area, 0.0)
+
+@jax.custom_jvp
+def _bev_intersection_area(a, b, offsets_a=None, offsets_b=None):
+    """Exact BEV intersection area of broadcastable (..., 7) boxes -> (...).
+
+    offsets_a / offsets_b: optional precomputed `_corner_offsets` of a and b. Values come
+    from the unrolled form; derivatives from the array form (same formula).
+    """
+    return _area_unrolled(a, b, offsets_a, offsets_b)
+
+
+@_bev_intersection_area.defjvp
+def _bev_intersection_area_jvp(primals, tangents):
+    return jax.jvp(_area_arrays, primals, tangents)
 
 
 def _z_overlap(a, b):
@@ -134,6 +191,12 @@ def _z_overlap(a, b):
 def _safe_div(num, den):
     ok = den > 0
     return jnp.where(ok, num / jnp.where(ok, den, 1.0), 0.0)
+
+
+def _iou_from_offsets(a, b, offsets_a, offsets_b):
+    """3D IoU of broadcastable (..., 7) boxes whose `_corner_offsets` are precomputed."""
+    inter = _bev_intersection_area(a, b, offsets_a, offsets_b) * _z_overlap(a, b)
+    return jnp.clip(_safe_div(inter, cv.box_volume(a) + cv.box_volume(b) - inter), 0.0, 1.0)
 
 
 def rotated_overlap_3d(a, b):
@@ -154,7 +217,7 @@ def rotated_overlap_3d(a, b):
 def rotated_iou_3d_elementwise(a, b):
     """3D IoU of broadcastable (..., 7) box arrays -> (...) in [0, 1]; 0 where both are empty."""
     inter, union = rotated_overlap_3d(a, b)
-    return _safe_div(inter, union)
+    return jnp.clip(_safe_div(inter, union), 0.0, 1.0)
 
 
 def _enclosing_rectangle(a, b):
@@ -163,36 +226,33 @@ def _enclosing_rectangle(a, b):
     Its orientation is that of an edge of the convex hull of the 8 corners (Freeman-Shapira),
     so the candidates are one edge of each box and the 16 corner-to-corner bridges.
     """
-    origin = a[..., :2]
-    pts = _corners_rel(a, origin) + _corners_rel(b, origin)
-    dirs = [
-        (jnp.cos(a[..., cv.THETA]), jnp.sin(a[..., cv.THETA])),
-        (jnp.cos(b[..., cv.THETA]), jnp.sin(b[..., cv.THETA])),
-    ]
-    valid = [True, True]
-    for i in range(4):
-        for j in range(4, 8):
-            vx, vy = pts[j][0] - pts[i][0], pts[j][1] - pts[i][1]
-            n2 = vx * vx + vy * vy
-            ok = n2 > 1e-12
-            inv = jax.lax.rsqrt(jnp.where(ok, n2, 1.0))
-            dirs.append((vx * inv, vy * inv))
-            valid.append(ok)
-    best_area = best_1 = best_2 = None
-    for (ux, uy), ok in zip(dirs, valid):
-        along = [px * ux + py * uy for px, py in pts]
-        across = [py * ux - px * uy for px, py in pts]
-        side_1 = functools.reduce(jnp.maximum, along) - functools.reduce(jnp.minimum, along)
-        side_2 = functools.reduce(jnp.maximum, across) - functools.reduce(jnp.minimum, across)
-        area = jnp.where(ok, side_1 * side_2, jnp.inf)
-        if best_area is None:
-            best_area, best_1, best_2 = area, side_1, side_2
-        else:
-            better = area < best_area
-            best_area = jnp.where(better, area, best_area)
-            best_1 = jnp.where(better, side_1, best_1)
-            best_2 = jnp.where(better, side_2, best_2)
-    return best_1, best_2
+    batch = jnp.broadcast_shapes(a.shape[:-1], b.shape[:-1])
+    nd = len(batch)
+    oax, oay = _corner_offsets(a)
+    obx, oby = _corner_offsets(b)
+    ax, ay = _to_batch(oax, nd), _to_batch(oay, nd)
+    bx = _to_batch(obx, nd) + (b[..., cv.X] - a[..., cv.X])
+    by = _to_batch(oby, nd) + (b[..., cv.Y] - a[..., cv.Y])
+    ax, ay, bx, by = (jnp.broadcast_to(v, (4,) + batch) for v in (ax, ay, bx, by))
+    px, py = jnp.concatenate([ax, bx], 0), jnp.concatenate([ay, by], 0)  # (8, ...)
+    vx = (bx[None] - ax[:, None]).reshape((16,) + batch)
+    vy = (by[None] - ay[:, None]).reshape((16,) + batch)
+    n2 = vx * vx + vy * vy
+    ok = n2 > 1e-12
+    inv = jax.lax.rsqrt(jnp.where(ok, n2, 1.0))
+    yaw = lambda box: jnp.broadcast_to(box[..., cv.THETA], batch)[None]
+    theta = jnp.concatenate([yaw(a), yaw(b)], 0)
+    ux = jnp.concatenate([jnp.cos(theta), vx * inv], 0)  # (18, ...) unit directions
+    uy = jnp.concatenate([jnp.sin(theta), vy * inv], 0)
+    ok = jnp.concatenate([jnp.ones((2,) + batch, bool), ok], 0)
+    along = ux[:, None] * px[None] + uy[:, None] * py[None]  # (18, 8, ...)
+    across = ux[:, None] * py[None] - uy[:, None] * px[None]
+    side_1 = jnp.max(along, 1) - jnp.min(along, 1)
+    side_2 = jnp.max(across, 1) - jnp.min(across, 1)
+    area = jnp.where(ok, side_1 * side_2, jnp.inf)
+    best = jnp.argmin(area, 0)
+    pick = lambda v: jnp.take_along_axis(v, best[None], 0)[0]
+    return pick(side_1), pick(side_2)
 
 
 def _z_extent(a, b):
