@@ -170,8 +170,8 @@ def encode_deltas(boxes, anchors, snap_tol: float = DEFAULT_SNAP_TOL):
 def decode_deltas(deltas, anchors):
     """Boxes from deltas and anchors; the inverse of `encode_deltas`.
 
-    Log size ratios are clamped from above at ``LOG_RATIO_CLIP`` (as torchvision) and the offsets to [-0.5, 0.5] before
-    the parallelogram is rectified (module doc).
+    Log size ratios are clamped from above at ``LOG_RATIO_CLIP`` (as torchvision) and the
+    offsets to [-0.5, 0.5] before the parallelogram is rectified (module doc).
 
     Args:
       deltas: (..., 8) (dx, dy, dz, dw, dl, dh, alpha, beta).

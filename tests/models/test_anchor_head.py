@@ -5,13 +5,32 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from nerfrpn_jax.boxes import box_corners_bev, rotated_iou_3d_elementwise
+from nerfrpn_jax.boxes import box_corners_bev
 from nerfrpn_jax.models import anchor_head as ah
 from nerfrpn_jax.models import anchor_targets as at
 from nerfrpn_jax.models import anchors as an
 from nerfrpn_jax.models import box_coder
 
 SHAPES = [(4, 4, 2), (2, 2, 1), (1, 1, 1), (1, 1, 1)]
+
+
+def same_physical_boxes(a, b, tol):
+    """True when (N, 7) boxes a and b describe the same cuboids (float64 numpy oracle, blind to
+    the (w, l, theta) symmetries): equal z-ranges and the same 4 BEV corners in any order."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+
+    def corners(x):
+        c, s = np.cos(x[:, 6]), np.sin(x[:, 6])
+        sx = np.array([-1, 1, 1, -1]) * 0.5
+        sy = np.array([-1, -1, 1, 1]) * 0.5
+        px = x[:, :1] + c[:, None] * sx * x[:, 3:4] - s[:, None] * sy * x[:, 4:5]
+        py = x[:, 1:2] + s[:, None] * sx * x[:, 3:4] + c[:, None] * sy * x[:, 4:5]
+        return np.stack([px, py], -1)
+
+    dist = np.linalg.norm(corners(a)[:, :, None] - corners(b)[:, None], axis=-1).min(-1)
+    scale = np.maximum(np.abs(b[:, 3:6]).max(-1), 1.0)
+    z_ok = np.allclose(a[:, [2, 5]], b[:, [2, 5]], atol=tol * scale.max())
+    return bool(z_ok and np.all(dist.max(-1) <= tol * scale))
 
 
 def _param_count(tree):
@@ -27,7 +46,7 @@ def test_param_count_at_paper_width():
 def test_forward_shapes_and_init():
     head = ah.AnchorHead(width=8, num_convs=2, lowering="lax")
     feats = [jnp.ones((2,) + s + (8,)) for s in SHAPES]
-    outs, variables = jax.jit(head.init_with_output)(jax.random.key(0), feats)
+    outs, variables = jax.jit(head.init_with_output)(jax.random.key(0, impl="rbg"), feats)
     for s, o in zip(SHAPES, outs):
         assert o["logits"].shape == (2,) + s + (13,)
         assert o["deltas"].shape == (2,) + s + (13, 8)
@@ -157,9 +176,9 @@ def test_sampler_is_seeded():
     np.testing.assert_array_equal(np.asarray(a[0]), np.asarray(b[0]))
     assert not np.array_equal(np.asarray(a[0]), np.asarray(c[0]))
     # Every positive is drawn with the same probability: over many keys, roughly uniform.
-    keys = jax.random.split(jax.random.key(3), 200)
     counts = np.zeros(len(labels))
-    for idx, pos, _ in zip(*jax.jit(jax.vmap(lambda k: at.sample_anchors(k, labels)))(keys)):
+    for key in jax.random.split(jax.random.key(3), 200):
+        idx, pos, _ = _sample(key, labels)
         counts[np.asarray(idx)[np.asarray(pos)]] += 1
     freq = counts[labels == 1] / 200
     assert abs(freq.mean() - 128 / 300) < 1e-6 and freq.min() > 0.25 and freq.max() < 0.6
@@ -174,9 +193,10 @@ def test_anchor_targets_decode_to_matched_gt(small_case):
     pos = np.asarray(targets["is_positive"])
     assert pos.sum(1).min() > 0 and np.asarray(targets["valid"]).sum(1).max() <= 256
     idx = np.asarray(targets["indices"])
-    iou = np.asarray(jax.jit(lambda d, a, g: rotated_iou_3d_elementwise(box_coder.decode_deltas(d, a), g))(
-        targets["deltas"], jnp.asarray(anchors)[idx], targets["gt_boxes"]))
-    assert np.all(iou[pos] > 0.999)
+    decoded = jax.jit(box_coder.decode_deltas)(targets["deltas"], jnp.asarray(anchors)[idx])
+    gt_pos = np.asarray(targets["gt_boxes"])[pos]
+    assert same_physical_boxes(np.asarray(decoded)[pos], gt_pos, 1e-3)
+    assert not same_physical_boxes(np.asarray(decoded)[pos] * [1, 1, 1, 1.01, 1, 1, 1], gt_pos, 1e-3)
     labels = np.stack([np.asarray(_match(anchors, v, g, m)[0])
                        for v, g, m in zip(batch_valid, batch_gt, batch_mask)])
     assert np.all(np.take_along_axis(labels, idx, 1)[pos] == 1)

@@ -112,7 +112,8 @@ def test_decode_clamps():
     decode = jax.jit(bc.decode_deltas)
     out = np.asarray(decode(deltas, anchor))
     clamped = deltas.copy()
-    clamped[0, 3], clamped[0, 5], clamped[0, 6], clamped[0, 7] = bc.LOG_RATIO_CLIP, bc.LOG_RATIO_CLIP, 0.5, -0.5
+    clamped[0, [3, 5]] = bc.LOG_RATIO_CLIP
+    clamped[0, 6:] = [0.5, -0.5]
     np.testing.assert_allclose(out, np.asarray(decode(clamped, anchor)), rtol=1e-6)
     assert out[0, 5] == pytest.approx(30 * 1000 / 16, rel=1e-5)  # h = h_a * 1000/16
     # offsets (0.5, -0.5): the decoded box is the hull itself.

@@ -11,6 +11,8 @@ import pytest
 from nerfrpn_jax.models import detector as dt
 
 # A CPU-sized network: VGG19 at 1/16 width and 1 conv per stage, 16-channel FPN and head.
+# Flax init under jit compiles ~6x faster with the "rbg" PRNG than with threefry.
+KEY = jax.random.key(0, impl="rbg")
 TINY = dict(backbone="vgg19", backbone_kwargs={"width_mult": 1 / 16, "depth_mult": 0.25},
             width=16, head_convs=1, lowering="lax", pre_nms_top_k=64, post_nms_top_k=32)
 
@@ -32,7 +34,7 @@ def test_build_from_config_dict_and_errors():
     assert det.config.head == "anchor" and det.config.nms_iou == 0.3 and det.config.num_samples == 128
     assert det.config.backbone_kwargs == (("depth_mult", 0.25), ("width_mult", 1 / 16))
     assert det.strides == (4, 8, 16, 32)
-    assert dt.build_detector(det.config) .config == det.config
+    assert dt.build_detector(det.config).config == det.config
     assert dt.build_detector().config == dt.DetectorConfig()
     with pytest.raises(ValueError, match="unknown option"):
         dt.build_detector(anchors_per_cell=9)
@@ -46,7 +48,7 @@ def test_tiny_anchor_detector_forward_loss_grad_predict():
     det = dt.build_detector(TINY, head="anchor")
     batch = _batch()
     outputs, variables = jax.jit(functools.partial(det.init_with_output, train=False))(
-        jax.random.key(0), batch["grid"])
+        KEY, batch["grid"])
     assert [o["logits"].shape for o in outputs] == [(1, 16, 16, 8, 13), (1, 8, 8, 4, 13),
                                                   (1, 4, 4, 2, 13), (1, 2, 2, 1, 13)]
     params = variables["params"]
@@ -70,7 +72,7 @@ def test_tiny_anchor_detector_forward_loss_grad_predict():
 def test_tiny_fcos_detector_forward_and_predict():
     det = dt.build_detector(TINY, head="fcos", fcos_num_scales=5)
     batch = _batch()
-    variables = jax.jit(functools.partial(det.init, train=False))(jax.random.key(0), batch["grid"])
+    variables = jax.jit(functools.partial(det.init, train=False))(KEY, batch["grid"])
     assert variables["params"]["head"]["scales"].shape == (5,)
     proposals = jax.jit(functools.partial(dt.predict, det))(variables, batch)
     scores, valid = np.asarray(proposals["scores"]), np.asarray(proposals["valid"])

@@ -7,12 +7,31 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from nerfrpn_jax.boxes import box_corners_bev, rotated_iou_3d_elementwise
+from nerfrpn_jax.boxes import box_corners_bev
 from nerfrpn_jax.models import fcos_head as fh
 from nerfrpn_jax.models import fcos_targets as ft
 
 SHAPES = [(8, 8, 4), (4, 4, 2), (2, 2, 1), (1, 1, 1)]
 STRIDES = (4, 8, 16, 32)
+
+
+def same_physical_boxes(a, b, tol):
+    """True when (N, 7) boxes a and b describe the same cuboids (float64 numpy oracle, blind to
+    the (w, l, theta) symmetries): equal z-ranges and the same 4 BEV corners in any order."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+
+    def corners(x):
+        c, s = np.cos(x[:, 6]), np.sin(x[:, 6])
+        sx = np.array([-1, 1, 1, -1]) * 0.5
+        sy = np.array([-1, -1, 1, 1]) * 0.5
+        px = x[:, :1] + c[:, None] * sx * x[:, 3:4] - s[:, None] * sy * x[:, 4:5]
+        py = x[:, 1:2] + s[:, None] * sx * x[:, 3:4] + c[:, None] * sy * x[:, 4:5]
+        return np.stack([px, py], -1)
+
+    dist = np.linalg.norm(corners(a)[:, :, None] - corners(b)[:, None], axis=-1).min(-1)
+    scale = np.maximum(np.abs(b[:, 3:6]).max(-1), 1.0)
+    z_ok = np.allclose(a[:, [2, 5]], b[:, [2, 5]], atol=tol * scale.max())
+    return bool(z_ok and np.all(dist.max(-1) <= tol * scale))
 
 
 def _param_count(tree):
@@ -38,8 +57,9 @@ def test_group_norm_rule():
 def test_forward_outputs_and_init():
     shapes = SHAPES[:2]
     head = fh.FCOSHead(width=8, num_convs=1, num_levels=2, lowering="lax")
-    feats = [jax.random.normal(jax.random.key(i), (2,) + s + (8,)) for i, s in enumerate(shapes)]
-    outs, variables = jax.jit(head.init_with_output)(jax.random.key(0), feats)
+    rng = np.random.default_rng(0)
+    feats = [rng.normal(size=(2,) + s + (8,)).astype(np.float32) for s in shapes]
+    outs, variables = jax.jit(head.init_with_output)(jax.random.key(0, impl="rbg"), feats)
     for s, o in zip(shapes, outs):
         assert o["cls_logits"].shape == (2,) + s and o["centerness_logits"].shape == (2,) + s
         assert o["box"].shape == (2,) + s + (8,)
@@ -149,8 +169,8 @@ def test_targets_decode_to_gt_at_every_positive(targets_case):
     pos = targets["labels"]
     boxes = fh.decode_boxes(targets["box"], locs[None], strides[None])
     matched = np.take_along_axis(gt, targets["matched"][..., None], axis=1)
-    iou = np.asarray(jax.jit(rotated_iou_3d_elementwise)(boxes, matched))
-    assert np.all(iou[pos] > 0.99), iou[pos].min()
+    assert same_physical_boxes(np.asarray(boxes)[pos], matched[pos], 1e-3)
+    assert not same_physical_boxes(np.asarray(boxes)[pos] + [0, 0, 0, 0, 0, 0, 0.01], matched[pos], 1e-3)
 
 
 def test_centerness_target(targets_case):

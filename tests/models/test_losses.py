@@ -1,6 +1,7 @@
 """RPN losses: elementwise terms against numpy formulas, the anchor and FCOS objectives,
 finiteness of values and gradients with padded voxels and with no GT box."""
 
+import functools
 import math
 
 import jax
@@ -36,7 +37,8 @@ def test_focal_bce_smooth_l1_against_numpy():
     a = np.abs(x)
     np.testing.assert_allclose(got[2], np.where(a < 1 / 9, 4.5 * a * a, a - 1 / 18), rtol=1e-5)
     # Stable at extreme logits.
-    assert np.all(np.isfinite(np.asarray(losses.sigmoid_bce(jnp.array([-200.0, 200.0]), jnp.array([1.0, 0.0])))))
+    extreme = losses.sigmoid_bce(jnp.array([-200.0, 200.0]), jnp.array([1.0, 0.0]))
+    np.testing.assert_allclose(extreme, [200.0, 200.0])
 
 
 def test_box_iou_losses():
@@ -111,7 +113,8 @@ def test_anchor_loss_values(anchor_case):
     expected = pos.sum() * (0.5 - 1 / 18) / valid.sum()
     assert float(parts["box"]) == pytest.approx(expected, rel=1e-5)
     # The IoU-type switch on decoded boxes: perfect deltas give ~0.
-    _, parts = jax.jit(lambda *a: losses.anchor_loss(*a, reg_loss="giou"))(logits, deltas, anchors, targets)
+    linear_iou = jax.jit(functools.partial(losses.anchor_loss, reg_loss="linear_iou"))
+    _, parts = linear_iou(logits, deltas, anchors, targets)
     assert float(parts["box"]) == pytest.approx(0.0, abs=1e-4)
     with pytest.raises(ValueError, match="reg_loss must be one of"):
         losses.anchor_loss(logits, deltas, anchors, targets, reg_loss="l2")
