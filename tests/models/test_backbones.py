@@ -34,6 +34,29 @@ def _count(tree):
     return sum(int(np.prod(x.shape)) for x in jax.tree.leaves(tree))
 
 
+def _random_variables(init, *args, seed=0):
+    """Variables of the right shapes filled on the host (skips compiling the random init).
+
+    Kernels ~ N(0, 1 / fan_in), biases 0, norm scales 1, BatchNorm mean 0 / var 1, Swin's
+    relative position tables ~ N(0, 0.02^2).
+    """
+    rng = np.random.default_rng(seed)
+
+    def fill(path, leaf):
+        name = path[-1].key
+        if name == "kernel":
+            value = rng.normal(size=leaf.shape) / np.sqrt(np.prod(leaf.shape[:-1]))
+        elif name in ("scale", "var"):
+            value = np.ones(leaf.shape)
+        elif name == "relative_position_bias_table":
+            value = 0.02 * rng.normal(size=leaf.shape)
+        else:
+            value = np.zeros(leaf.shape)
+        return jnp.asarray(value, leaf.dtype)
+
+    return jax.tree_util.tree_map_with_path(fill, jax.eval_shape(init, jax.random.key(0), *args))
+
+
 @pytest.mark.parametrize("name", sorted(PAPER_COUNTS))
 def test_paper_size_counts_and_shapes_exact(name):
     model = FeatureExtractor(name)
@@ -55,12 +78,12 @@ def test_paper_size_counts_and_shapes_exact(name):
 
 @pytest.mark.parametrize("name", sorted(SMALL))
 def test_small_variant_real_forward_non_cubic(name):
-    grid = jax.random.uniform(jax.random.key(0), (1, 64, 48, 32, 4))
+    grid = jnp.asarray(np.random.default_rng(0).random((1, 64, 48, 32, 4)), jnp.float32)
     grid, mask = pad_to_multiple(grid, None, 32)
     assert grid.shape == (1, 64, 64, 32, 4)
     # the lax lowering keeps the compile small; lowerings are checked in test_conv3d.py
     model = FeatureExtractor(name, SMALL[name], fpn_channels=16, lowering="lax")
-    variables = jax.jit(model.init)(jax.random.key(1), grid)
+    variables = _random_variables(model.init, grid)
 
     @jax.jit
     def run(variables, x):
@@ -86,11 +109,11 @@ def test_small_variant_real_forward_non_cubic(name):
 
 
 def test_remat_gives_the_same_gradients():
-    grid = jax.random.uniform(jax.random.key(0), (1, 32, 32, 32, 4))
+    grid = jnp.asarray(np.random.default_rng(0).random((1, 32, 32, 32, 4)), jnp.float32)
     grads = []
     for remat in (False, True):
         model = build_backbone("vgg19", width_mult=0.125, depth_mult=0.25, remat=remat, lowering="lax")
-        variables = jax.jit(model.init)(jax.random.key(1), grid)
+        variables = _random_variables(model.init, grid)
 
         def loss(params):
             outs, _ = model.apply({**variables, "params": params}, grid, train=True, mutable=["batch_stats"])
@@ -139,11 +162,11 @@ def test_window_partition_round_trip():
 @pytest.fixture(scope="module")
 def swin_blocks():
     """Plain and shifted 8^3 blocks (window 4, shift 2) with one forward function each."""
-    x = jax.random.normal(jax.random.key(0), (1, 8, 8, 8, 8))
+    x = jnp.asarray(np.random.default_rng(0).normal(size=(1, 8, 8, 8, 8)), jnp.float32)
     blocks = {}
     for shifted in (False, True):
         block = SwinBlock3D(num_heads=2, window=4, shifted=shifted)
-        params = jax.jit(lambda k, x: block.init(k, x, False))(jax.random.key(1), x)
+        params = _random_variables(lambda k, x: block.init(k, x, False), x, seed=1)
         blocks[shifted] = jax.jit(lambda x, block=block, params=params: block.apply(params, x, False))
     return x, blocks
 
@@ -173,9 +196,9 @@ def test_swin_padded_tokens_are_not_attended():
     # A 6-token axis with window 4 is padded to 8: windows [0, 4) and [4, 6) + 2 padding.
     # If padding is masked, tokens 4, 5 see exactly what they see in a 2-token grid of just
     # them (window 2, same relative-position table rows), and tokens 0..3 what they see alone.
-    x = jax.random.normal(jax.random.key(3), (1, 6, 4, 4, 8))
+    x = jnp.asarray(np.random.default_rng(3).normal(size=(1, 6, 4, 4, 8)), jnp.float32)
     block = SwinBlock3D(num_heads=2, window=4)
-    params = jax.jit(lambda k, x: block.init(k, x, False))(jax.random.key(4), x)
+    params = _random_variables(lambda k, x: block.init(k, x, False), x, seed=4)
     forward = jax.jit(lambda x: block.apply(params, x, False))
     full = forward(x)
     np.testing.assert_allclose(full[:, 4:], forward(x[:, 4:]), rtol=1e-5, atol=1e-5)

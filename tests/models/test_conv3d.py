@@ -43,11 +43,11 @@ def _numpy_conv(x, k, strides, pads):
 
 
 def _case_arrays(case, seed=0):
-    shape, ksize, c_out, strides, padding = case
-    kx, kk, kr = jax.random.split(jax.random.key(seed), 3)
-    x = jax.random.normal(kx, shape)
-    k = jax.random.normal(kk, ksize + (shape[-1], c_out)) / np.sqrt(np.prod(ksize) * shape[-1])
-    return x, k
+    shape, ksize, c_out, _, _ = case
+    rng = np.random.default_rng(seed)
+    x = rng.normal(size=shape).astype(np.float32)
+    k = rng.normal(size=ksize + (shape[-1], c_out)) / np.sqrt(np.prod(ksize) * shape[-1])
+    return jnp.asarray(x), jnp.asarray(k, jnp.float32)
 
 
 def _all_cases(lowering):
@@ -102,15 +102,17 @@ def test_lowerings_jit_and_second_use_agree():
 
 
 def test_module_matches_flax_conv_and_has_its_params():
-    x = jax.random.normal(jax.random.key(1), (1, 6, 5, 4, 3))
+    x = jnp.asarray(np.random.default_rng(1).normal(size=(1, 6, 5, 4, 3)), jnp.float32)
     ours = Conv3D(7, (3, 3, 3), (1, 2, 1), "SAME", lowering="im2col")
     theirs = nn.Conv(7, (3, 3, 3), (1, 2, 1), "SAME")
-    params = jax.jit(ours.init)(jax.random.key(0), x)
-    shapes = jax.tree.map(jnp.shape, params)
-    assert shapes == jax.tree.map(jnp.shape, theirs.init(jax.random.key(0), x))
+    shapes = jax.tree.map(lambda p: p.shape, jax.eval_shape(ours.init, jax.random.key(0), x))
+    assert shapes == jax.tree.map(lambda p: p.shape, jax.eval_shape(theirs.init, jax.random.key(0), x))
     assert shapes == {"params": {"kernel": (3, 3, 3, 3, 7), "bias": (7,)}}
-    params = jax.tree.map(lambda p: jax.random.normal(jax.random.key(2), p.shape), params)
-    assert _rel(jax.jit(ours.apply)(params, x), jax.jit(theirs.apply)(params, x)) < 1e-5
+    rng = np.random.default_rng(2)
+    params = jax.tree.map(lambda s: jnp.asarray(rng.normal(size=s), jnp.float32), shapes,
+                          is_leaf=lambda s: isinstance(s, tuple))
+    got, want = jax.jit(lambda p, x: (ours.apply(p, x), theirs.apply(p, x)))(params, x)
+    assert _rel(got, want) < 1e-5
     no_bias = jax.eval_shape(Conv3D(7, 1, use_bias=False).init, jax.random.key(0), x)
     assert jax.tree.map(lambda p: p.shape, no_bias) == {"params": {"kernel": (1, 1, 1, 3, 7)}}
 

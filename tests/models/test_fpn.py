@@ -24,8 +24,8 @@ def test_upsample_nearest_matches_numpy(size_in, size_out):
 
 
 def _features(sizes, channels, seed=0):
-    keys = jax.random.split(jax.random.key(seed), len(sizes))
-    return [jax.random.normal(k, (1, *s, c)) for k, s, c in zip(keys, sizes, channels)]
+    rng = np.random.default_rng(seed)
+    return [jnp.asarray(rng.normal(size=(1, *s, c)), jnp.float32) for s, c in zip(sizes, channels)]
 
 
 def test_structure_odd_sizes_and_top_down_flow():
