@@ -1,0 +1,11 @@
+"""NeRF-RPN, anchor-based head on a Swin-S backbone + FPN, with the paper's training defaults.
+
+  nerfrpn train --config configs/anchor_swin_s.py --workdir runs/anchor_swin_s --config.data.root=DATA
+  nerfrpn train --config configs/anchor_swin_s.py:hypersim ...   (presets: front3d (default), hypersim, scannet)
+"""
+
+from nerfrpn_jax.train.presets import paper_config
+
+
+def get_config(preset: str = "front3d"):
+    return paper_config("anchor", "swin_s", preset)

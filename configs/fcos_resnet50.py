@@ -1,0 +1,11 @@
+"""NeRF-RPN, anchor-free (FCOS) head on a ResNet-50 backbone + FPN, with the paper's training defaults.
+
+  nerfrpn train --config configs/fcos_resnet50.py --workdir runs/fcos_resnet50 --config.data.root=DATA
+  nerfrpn train --config configs/fcos_resnet50.py:hypersim ...   (presets: front3d (default), hypersim, scannet)
+"""
+
+from nerfrpn_jax.train.presets import paper_config
+
+
+def get_config(preset: str = "front3d"):
+    return paper_config("fcos", "resnet50", preset)

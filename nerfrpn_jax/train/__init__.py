@@ -1,0 +1,10 @@
+"""Training: configs, input pipeline, optimizer, pmapped train step, checkpoints, the loop.
+
+Modules: `config_utils` (config files and ``--config.KEY=VALUE`` overrides), `presets`
+(paper defaults shared by configs/*.py), `input_pipeline` (seeded data order, padding,
+device sharding), `optim` (clipped AdamW + one-cycle), `state` (TrainState, the model
+interface), `model` (a detector from the config as a `TrainableModel`), `step` (jit/pmap
+train step with the non-finite guard), `checkpoint` (orbax latest + best), `distributed`
+(jax.distributed set-up), `loop` (`train`), `cli` (`nerfrpn train`). Import the submodule
+you need; this package imports nothing heavy.
+"""

@@ -1,0 +1,129 @@
+"""`nerfrpn train`: train a proposal network from an ml_collections config.
+
+  nerfrpn train --config configs/NAME.py[:PRESET] --workdir DIR [--resume] [--config.KEY=VALUE ...]
+
+Config overrides use the ml_collections form (``--config.optim.lr=1e-4`` or
+``--config.optim.lr 1e-4``) and may appear anywhere after ``train``. Multi-process runs add
+``--coordinator-address HOST:PORT --num-processes N --process-id I`` (or the environment
+variables of `nerfrpn_jax.train.distributed`). Exit status: 0 done, 1 bad data or workdir,
+2 bad config or flags, 3 stopped by the non-finite-loss guard.
+
+jax and the model code are imported inside `run_train`, so ``nerfrpn --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+
+class _OverrideParser(argparse.ArgumentParser):
+    """An ArgumentParser that takes ``--config.KEY=VALUE`` items out before parsing and
+    stores them as ``config_overrides`` [(key, raw value), ...] on the namespace."""
+
+    def parse_known_args(self, args=None, namespace=None):
+        from nerfrpn_jax.train.config_utils import ConfigError, split_overrides
+
+        args = sys.argv[1:] if args is None else list(args)
+        try:
+            rest, overrides = split_overrides(args)
+        except ConfigError as e:
+            self.error(str(e))
+        namespace, extras = super().parse_known_args(rest, namespace)
+        namespace.config_overrides = getattr(namespace, "config_overrides", []) + overrides
+        return namespace, extras
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "train",
+        help="train a NeRF-RPN proposal network",
+        description=(
+            "Train an RPN (anchor or FCOS head; VGG19, ResNet-50 or Swin-S backbone) from a config file, "
+            "data-parallel over all local devices (and processes). Writes config.json, train.log, "
+            "tensorboard/ and checkpoints/{latest,best} under --workdir."
+        ),
+        epilog=(
+            "Config overrides: --config.KEY=VALUE, e.g. --config.optim.lr=1e-4 "
+            "--config.data.root=data/front3d --config.train.num_steps=100. Presets: "
+            "--config configs/fcos_vgg19.py:hypersim (front3d, hypersim, scannet)."
+        ),
+    )
+    # Let --config.KEY=VALUE items through the top-level parse_args (see _OverrideParser).
+    parser.__class__ = _OverrideParser
+    parser.add_argument("--config", required=True, metavar="FILE[:PRESET]",
+                        help="config file with get_config(), e.g. configs/fcos_vgg19.py or configs/fcos_vgg19.py:hypersim")
+    parser.add_argument("--workdir", help="run directory (required unless --print-config)")
+    parser.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in --workdir")
+    parser.add_argument("--print-config", action="store_true", help="print the resolved config as JSON and exit")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    dist = parser.add_argument_group("multi-process (defaults from JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, "
+                                     "JAX_PROCESS_ID, JAX_LOCAL_DEVICE_IDS)")
+    dist.add_argument("--coordinator-address", default=None, metavar="HOST:PORT", help="process 0's address and a free port")
+    dist.add_argument("--num-processes", type=int, default=None, help="number of processes")
+    dist.add_argument("--process-id", type=int, default=None, help="this process's id in [0, N)")
+    dist.add_argument("--local-device-ids", default=None, metavar="IDS", help="comma-separated local device ids")
+    dist.add_argument("--cluster-detection", choices=("none", "auto"), default="none",
+                      help="'auto': let jax detect Slurm / Open MPI / TPU / Kubernetes settings")
+    parser.set_defaults(func=run_train, config_overrides=[])
+
+
+def resolve_config(spec: str, overrides):
+    """load_config + apply_overrides, locked against new keys."""
+    from nerfrpn_jax.train.config_utils import apply_overrides, load_config
+
+    config = load_config(spec)
+    apply_overrides(config, overrides)
+    config.lock()
+    return config
+
+
+def run_train(args: argparse.Namespace) -> int:
+    from nerfrpn_jax.train.config_utils import ConfigError
+
+    try:
+        config = resolve_config(args.config, args.config_overrides)
+    except ConfigError as e:
+        print(f"nerfrpn train: {e}", file=sys.stderr)
+        return 2
+    if args.print_config:
+        from nerfrpn_jax.train.config_utils import config_to_json
+
+        print(config_to_json(config))
+        return 0
+    if not args.workdir:
+        print("nerfrpn train: --workdir is required", file=sys.stderr)
+        return 2
+
+    from nerfrpn_jax.train import distributed
+
+    try:
+        settings = distributed.resolve_settings(
+            coordinator_address=args.coordinator_address, num_processes=args.num_processes,
+            process_id=args.process_id, local_device_ids=args.local_device_ids,
+            cluster_detection=args.cluster_detection,
+        )
+    except ValueError as e:
+        print(f"nerfrpn train: {e}", file=sys.stderr)
+        return 2
+    distributed.initialize(settings)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s", stream=sys.stderr)
+    logging.getLogger("absl").setLevel(logging.WARNING)
+
+    from nerfrpn_jax.data.layout import DatasetError
+    from nerfrpn_jax.train.loop import NonFiniteLossError, TrainSetupError, train
+
+    try:
+        result = train(config, args.workdir, resume=args.resume, progress=not args.no_progress)
+    except NonFiniteLossError as e:
+        print(f"nerfrpn train: {e}", file=sys.stderr)
+        return 3
+    except (DatasetError, FileNotFoundError) as e:
+        print(f"nerfrpn train: {e}", file=sys.stderr)
+        return 1
+    except (TrainSetupError, ConfigError) as e:
+        print(f"nerfrpn train: {e}", file=sys.stderr)
+        return 2
+    print(f"trained to step {result.step}; checkpoints in {result.workdir / 'checkpoints'}")
+    return 0

@@ -1,0 +1,82 @@
+"""The detector of a config as a `TrainableModel` (`nerfrpn_jax.models.detector`).
+
+`detector_options(config)` maps ``config.model``, ``config.fcos``, ``config.anchor`` and
+``config.postprocess`` onto `DetectorConfig` fields; `build_trainable(config)` wraps the
+detector's init / loss / predict for the trainer:
+
+* the loss runs the network in training mode with ``rngs={"dropout": ...}`` (Swin-S
+  stochastic depth) and `detector.head_loss` with an independent key (anchor sampling);
+* batch norm uses each device's own batch statistics and the loss is normalised per
+  device, as in the authors' PyTorch DDP training; the trainer averages gradients and the
+  running statistics over devices (`nerfrpn_jax.train.step`). ``axis_name`` is therefore not
+  used here: the detector offers no cross-device batch norm or loss normalisation.
+"""
+
+from __future__ import annotations
+
+import jax
+
+from nerfrpn_jax.models import detector as detector_lib
+from nerfrpn_jax.train.state import TrainableModel
+
+
+def detector_options(config) -> dict:
+    """`DetectorConfig` fields from an ml_collections training config."""
+    m, f, a, p = config.model, config.fcos, config.anchor, config.postprocess
+    return dict(
+        backbone=m.backbone,
+        backbone_kwargs=m.backbone_kwargs.to_dict(),
+        width=m.fpn_channels,
+        head=m.head,
+        head_convs=m.head_convs,
+        lowering=m.lowering,
+        mixed_precision=m.mixed_precision,
+        remat=m.remat,
+        anchor_sizes=tuple(a.sizes),
+        pos_iou=a.pos_iou,
+        neg_iou=a.neg_iou,
+        num_samples=a.num_samples,
+        positive_fraction=a.positive_fraction,
+        anchor_reg_loss=a.reg_loss,
+        anchor_reg_weight=a.reg_weight,
+        smooth_l1_beta=a.smooth_l1_beta,
+        size_ranges=tuple(tuple(r) for r in f.size_ranges),
+        center_radius=f.center_radius,
+        fcos_reg_loss=f.reg_loss,
+        fcos_reg_weight=f.reg_weight,
+        focal_alpha=f.focal_alpha,
+        focal_gamma=f.focal_gamma,
+        pre_nms_top_k=p.pre_nms_top_k,
+        post_nms_top_k=p.post_nms_top_k,
+        nms_iou=p.nms_iou,
+        min_size=p.min_size,
+        score_threshold=p.score_threshold,
+    )
+
+
+def build_trainable(config) -> TrainableModel:
+    """The config's detector as a `TrainableModel` (module docstring)."""
+    detector = detector_lib.build_detector(detector_options(config))
+
+    def init(key, batch):
+        variables = dict(detector.init(key, batch["grid"], False))
+        params = variables.pop("params")
+        return params, variables
+
+    def loss(params, model_state, batch, key, axis_name):
+        del axis_name  # per-device statistics and normalisation (module docstring)
+        sample_key, dropout_key = jax.random.split(key)
+        mutable = list(model_state) or False
+        result = detector.apply({"params": params, **model_state}, batch["grid"], True, mutable=mutable,
+                                rngs={"dropout": dropout_key})
+        outputs, new_state = result if mutable else (result, model_state)
+        value, parts = detector_lib.head_loss(detector, outputs, batch, sample_key)
+        return value, (dict(parts), dict(new_state))
+
+    def predict(params, model_state, batch):
+        return detector_lib.predict(detector, {"params": params, **model_state}, batch)
+
+    c = config.model
+    description = (f"{c.head} RPN on {c.backbone} (backbone {dict(c.backbone_kwargs)}, FPN {c.fpn_channels}, "
+                   f"head convs {c.head_convs}, strides {detector.strides})")
+    return TrainableModel(init=init, loss=loss, predict=predict, description=description)
