@@ -17,14 +17,17 @@ The same physical box has several parameterisations: ``theta + pi`` is the same 
 ``(w, l, theta)`` equals ``(l, w, theta + pi/2)``. `canonicalize_boxes` picks one:
 ``w >= l`` and ``theta`` in ``[-pi/2, pi/2)``.
 
-Every function accepts any leading batch shape ``(...)`` and returns jnp arrays; they are
-jit- and vmap-able. `validate_boxes` is the host-side gate for public entry points.
+Every function accepts any leading batch shape ``(...)``. Like scenic's box utilities, the
+functions work on numpy and jnp alike: numpy in gives numpy out (host code, no compilation,
+float64 kept), jax arrays or tracers give jnp (jit- and vmap-able). `validate_boxes` is the
+host-side gate for public entry points.
 """
 
 from __future__ import annotations
 
 import dataclasses
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -34,6 +37,11 @@ AABB_DIM = 6  # (xmin, ymin, zmin, xmax, ymax, zmax)
 
 # Local-frame BEV corner signs, counter-clockwise: (-,-), (+,-), (+,+), (-,+).
 _BEV_SIGNS = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]], np.float32)
+
+
+def array_module(*arrays):
+    """jnp if any argument is a jax array or tracer, else numpy."""
+    return jnp if any(isinstance(a, (jax.Array, jax.core.Tracer)) for a in arrays) else np
 
 
 def validate_boxes(boxes, name: str = "boxes", dim: int = BOX_DIM) -> np.ndarray:
@@ -77,8 +85,9 @@ def _fmt_index(idx: tuple[int, ...]) -> str:
 
 def wrap_angle(theta, period: float = np.pi, start: float = -np.pi / 2):
     """Wraps angles into ``[start, start + period)`` (radians)."""
-    theta = jnp.asarray(theta)
-    return theta - jnp.floor((theta - start) / period) * period
+    xp = array_module(theta)
+    theta = xp.asarray(theta)
+    return theta - xp.floor((theta - start) / period) * period
 
 
 def canonicalize_boxes(boxes):
@@ -87,15 +96,16 @@ def canonicalize_boxes(boxes):
     Swaps (w, l) and adds pi/2 to theta where l > w, then wraps theta modulo pi.
     Shapes: (..., 7) -> (..., 7), same units.
     """
-    boxes = jnp.asarray(boxes)
+    xp = array_module(boxes)
+    boxes = xp.asarray(boxes)
     w, l = boxes[..., W], boxes[..., L]
     swap = l > w
-    theta = boxes[..., THETA] + jnp.where(swap, np.pi / 2, 0.0)
-    return jnp.concatenate(
+    theta = boxes[..., THETA] + xp.where(swap, np.pi / 2, 0.0)
+    return xp.concatenate(
         [
             boxes[..., :W],
-            jnp.where(swap, l, w)[..., None],
-            jnp.where(swap, w, l)[..., None],
+            xp.where(swap, l, w)[..., None],
+            xp.where(swap, w, l)[..., None],
             boxes[..., H:THETA],
             wrap_angle(theta)[..., None],
         ],
@@ -105,54 +115,60 @@ def canonicalize_boxes(boxes):
 
 def box_corners_bev(boxes):
     """BEV (top-down) corners, counter-clockwise. (..., 7) -> (..., 4, 2), same units."""
-    boxes = jnp.asarray(boxes)
-    c, s = jnp.cos(boxes[..., THETA]), jnp.sin(boxes[..., THETA])
+    xp = array_module(boxes)
+    boxes = xp.asarray(boxes)
+    c, s = xp.cos(boxes[..., THETA]), xp.sin(boxes[..., THETA])
     half_w = 0.5 * boxes[..., W, None] * _BEV_SIGNS[:, 0]  # (..., 4)
     half_l = 0.5 * boxes[..., L, None] * _BEV_SIGNS[:, 1]
     x = boxes[..., X, None] + c[..., None] * half_w - s[..., None] * half_l
     y = boxes[..., Y, None] + s[..., None] * half_w + c[..., None] * half_l
-    return jnp.stack([x, y], axis=-1)
+    return xp.stack([x, y], axis=-1)
 
 
 def box_corners(boxes):
     """3D corners. (..., 7) -> (..., 8, 3): the 4 bottom corners (z - h/2) counter-
     clockwise as in `box_corners_bev`, then the 4 top corners in the same order."""
-    boxes = jnp.asarray(boxes)
+    xp = array_module(boxes)
+    boxes = xp.asarray(boxes)
     bev = box_corners_bev(boxes)
     z0 = boxes[..., Z] - 0.5 * boxes[..., H]
     z1 = boxes[..., Z] + 0.5 * boxes[..., H]
-    bottom = jnp.concatenate([bev, jnp.broadcast_to(z0[..., None, None], bev.shape[:-1] + (1,))], -1)
-    top = jnp.concatenate([bev, jnp.broadcast_to(z1[..., None, None], bev.shape[:-1] + (1,))], -1)
-    return jnp.concatenate([bottom, top], axis=-2)
+    bottom = xp.concatenate([bev, xp.broadcast_to(z0[..., None, None], bev.shape[:-1] + (1,))], -1)
+    top = xp.concatenate([bev, xp.broadcast_to(z1[..., None, None], bev.shape[:-1] + (1,))], -1)
+    return xp.concatenate([bottom, top], axis=-2)
 
 
 def bev_hull_extent(boxes):
     """Full x and y extents of each box's axis-aligned BEV hull. (..., 7) -> (..., 2)."""
-    boxes = jnp.asarray(boxes)
-    c, s = jnp.abs(jnp.cos(boxes[..., THETA])), jnp.abs(jnp.sin(boxes[..., THETA]))
+    xp = array_module(boxes)
+    boxes = xp.asarray(boxes)
+    c, s = xp.abs(xp.cos(boxes[..., THETA])), xp.abs(xp.sin(boxes[..., THETA]))
     w, l = boxes[..., W], boxes[..., L]
-    return jnp.stack([w * c + l * s, w * s + l * c], axis=-1)
+    return xp.stack([w * c + l * s, w * s + l * c], axis=-1)
 
 
 def axis_aligned_hull(boxes):
     """Tight axis-aligned hull (xmin, ymin, zmin, xmax, ymax, zmax). (..., 7) -> (..., 6)."""
-    boxes = jnp.asarray(boxes)
-    half = 0.5 * jnp.concatenate([bev_hull_extent(boxes), boxes[..., H:THETA]], axis=-1)
-    return jnp.concatenate([boxes[..., :W] - half, boxes[..., :W] + half], axis=-1)
+    xp = array_module(boxes)
+    boxes = xp.asarray(boxes)
+    half = 0.5 * xp.concatenate([bev_hull_extent(boxes), boxes[..., H:THETA]], axis=-1)
+    return xp.concatenate([boxes[..., :W] - half, boxes[..., :W] + half], axis=-1)
 
 
 def aabb_to_boxes(aabb):
     """Axis-aligned (xmin, ymin, zmin, xmax, ymax, zmax) -> boxes with theta = 0.
     (..., 6) -> (..., 7)."""
-    aabb = jnp.asarray(aabb)
+    xp = array_module(aabb)
+    aabb = xp.asarray(aabb)
     centre = 0.5 * (aabb[..., :3] + aabb[..., 3:])
     size = aabb[..., 3:] - aabb[..., :3]
-    return jnp.concatenate([centre, size, jnp.zeros_like(size[..., :1])], axis=-1)
+    return xp.concatenate([centre, size, xp.zeros_like(size[..., :1])], axis=-1)
 
 
 def box_volume(boxes):
     """w * l * h. (..., 7) -> (...), in cubed units of the box frame."""
-    boxes = jnp.asarray(boxes)
+    xp = array_module(boxes)
+    boxes = xp.asarray(boxes)
     return boxes[..., W] * boxes[..., L] * boxes[..., H]
 
 
@@ -211,34 +227,38 @@ class GridFrame:
 
     def world_to_voxel_points(self, points):
         """(..., 3) metres -> (..., 3) voxels."""
-        points = jnp.asarray(points)
-        return (points - jnp.asarray(self.bbox_min, points.dtype)) / jnp.asarray(
+        xp = array_module(points)
+        points = xp.asarray(points)
+        return (points - xp.asarray(self.bbox_min, points.dtype)) / xp.asarray(
             self.voxel_size, points.dtype
         )
 
     def voxel_to_world_points(self, points):
         """(..., 3) voxels -> (..., 3) metres."""
-        points = jnp.asarray(points)
-        return points * jnp.asarray(self.voxel_size, points.dtype) + jnp.asarray(
+        xp = array_module(points)
+        points = xp.asarray(points)
+        return points * xp.asarray(self.voxel_size, points.dtype) + xp.asarray(
             self.bbox_min, points.dtype
         )
 
     def world_to_voxel_boxes(self, boxes):
         """(..., 7) boxes in metres -> (..., 7) boxes in voxels (theta unchanged)."""
-        boxes = jnp.asarray(boxes)
+        xp = array_module(boxes)
+        boxes = xp.asarray(boxes)
         xy = self._xy_scale()
-        scale = jnp.asarray([xy, xy, self.voxel_size[2]], boxes.dtype)
-        return jnp.concatenate(
+        scale = xp.asarray([xy, xy, self.voxel_size[2]], boxes.dtype)
+        return xp.concatenate(
             [self.world_to_voxel_points(boxes[..., :W]), boxes[..., W:THETA] / scale, boxes[..., THETA:]],
             axis=-1,
         )
 
     def voxel_to_world_boxes(self, boxes):
         """(..., 7) boxes in voxels -> (..., 7) boxes in metres (theta unchanged)."""
-        boxes = jnp.asarray(boxes)
+        xp = array_module(boxes)
+        boxes = xp.asarray(boxes)
         xy = self._xy_scale()
-        scale = jnp.asarray([xy, xy, self.voxel_size[2]], boxes.dtype)
-        return jnp.concatenate(
+        scale = xp.asarray([xy, xy, self.voxel_size[2]], boxes.dtype)
+        return xp.concatenate(
             [self.voxel_to_world_points(boxes[..., :W]), boxes[..., W:THETA] * scale, boxes[..., THETA:]],
             axis=-1,
         )

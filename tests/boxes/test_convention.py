@@ -104,3 +104,20 @@ def test_grid_frame_rejects_bad_specs():
 def test_validate_boxes_errors(bad, match):
     with pytest.raises(ValueError, match=match):
         cv.validate_boxes(bad)
+
+
+def test_numpy_in_numpy_out_jax_in_jax_out():
+    import jax
+    import jax.numpy as jnp
+
+    boxes64 = _boxes(3).astype(np.float64)
+    fns = [cv.box_corners, cv.box_corners_bev, cv.axis_aligned_hull, cv.canonicalize_boxes, cv.box_volume,
+           cv.bev_hull_extent]
+    for fn in fns:
+        host = fn(boxes64)
+        dev = fn(jnp.asarray(boxes64, jnp.float32))
+        assert isinstance(host, np.ndarray) and host.dtype == np.float64
+        assert isinstance(dev, jax.Array)
+        np.testing.assert_allclose(host, np.asarray(dev), rtol=1e-5, atol=1e-4)
+    jitted = jax.jit(cv.axis_aligned_hull)(jnp.asarray(boxes64, jnp.float32))
+    np.testing.assert_allclose(np.asarray(jitted), cv.axis_aligned_hull(boxes64), atol=1e-4)
