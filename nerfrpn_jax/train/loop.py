@@ -28,6 +28,7 @@ so the newest checkpoint is the last good state.
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
 import math
 import time
@@ -39,7 +40,7 @@ import numpy as np
 
 from nerfrpn_jax.train import config_utils, input_pipeline, optim
 from nerfrpn_jax.train import step as step_lib
-from nerfrpn_jax.train.state import TrainableModel, TrainState, create_train_state, replicate, to_host, unreplicate_to_host
+from nerfrpn_jax.train.state import TrainableModel, TrainState, create_train_state, replicate, unreplicate_to_host
 
 log = logging.getLogger("nerfrpn_jax.train")
 
@@ -94,14 +95,19 @@ class _Logger:
     def __init__(self, workdir: Path, enabled: bool, purge_step: int | None):
         self.writer = None
         self.handler = None
+        self.saved_level = None
         if not enabled:
             return
         from tensorboardX import SummaryWriter
 
         self.writer = SummaryWriter(logdir=str(workdir / "tensorboard"), purge_step=purge_step)
         self.handler = logging.FileHandler(workdir / "train.log")
+        self.handler.setLevel(logging.INFO)
         self.handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
         log.addHandler(self.handler)
+        if log.getEffectiveLevel() > logging.INFO:  # the log file always gets INFO records
+            self.saved_level = log.level
+            log.setLevel(logging.INFO)
 
     def scalars(self, prefix: str, values: dict, step: int) -> None:
         if self.writer is None:
@@ -116,6 +122,8 @@ class _Logger:
         if self.handler is not None:
             log.removeHandler(self.handler)
             self.handler.close()
+        if self.saved_level is not None:
+            log.setLevel(self.saved_level)
 
 
 def evaluate(
@@ -153,6 +161,71 @@ def _headline(metrics: dict) -> dict[str, float]:
     return {k: v for k, v in metrics.items() if isinstance(v, float) and not k.startswith("per_scene")}
 
 
+@dataclasses.dataclass
+class _Setup:
+    """What a run needs besides its state: data, model, optimizer, schedule."""
+
+    train_info: input_pipeline.SplitInfo
+    eval_info: input_pipeline.SplitInfo | None
+    source: input_pipeline.SceneSource
+    batches: input_pipeline.TrainBatches
+    num_steps: int
+    augment: dict | None
+    model: TrainableModel
+    tx: object
+    schedule: object
+    example: dict
+
+
+def _prepare(config, *, source, model, local_devices: int) -> _Setup:
+    """Scans the splits, fixes the batch geometry, builds the model and the optimizer."""
+    tc, dc = config.train, config.data
+    augment = step_lib.augment_kwargs(config.augment)
+    train_names = input_pipeline.load_split_names(dc.root, dc.split_file, dc.train_split)
+    train_info = input_pipeline.scan_split(
+        dc.root, train_names, pad_multiple=dc.pad_multiple,
+        square_xy=augment is not None and augment["p_rot90"] > 0,
+        pad_shape=tuple(dc.pad_shape) if dc.pad_shape else None, max_boxes=dc.max_boxes,
+    )
+    eval_info = None
+    if config.eval.every_epochs > 0 or config.eval.at_end:
+        eval_names = input_pipeline.load_split_names(dc.root, dc.split_file, dc.eval_split)
+        if eval_names:
+            eval_info = input_pipeline.scan_split(dc.root, eval_names, pad_multiple=dc.pad_multiple,
+                                                  max_boxes=dc.max_boxes)
+        else:
+            log.warning("split %r is empty: no evaluation", dc.eval_split)
+    source = source or input_pipeline.SceneSource(dc.root, density=dc.density, cache_size=dc.cache_scenes)
+    try:
+        batches = input_pipeline.TrainBatches(
+            source, train_info, seed=dc.shuffle_seed, global_batch=tc.batch_size,
+            process_index=jax.process_index(), process_count=jax.process_count(), local_devices=local_devices,
+            prefetch=dc.prefetch, workers=dc.workers,
+        )
+        num_steps = total_steps(tc, batches.steps_per_epoch)
+        if model is None:
+            from nerfrpn_jax.train.model import build_trainable
+
+            model = build_trainable(config)
+        tx = optim.make_optimizer(config.optim)
+        schedule = optim.make_schedule(config.optim, num_steps)
+    except ValueError as e:
+        raise TrainSetupError(str(e)) from e
+    example = _first_device(batches.batch(0).arrays)
+    return _Setup(train_info, eval_info, source, batches, num_steps, augment, model, tx, schedule, example)
+
+
+def _nonfinite_error(count: int, step: int, names: list[str], last_checkpoint: int | None, workdir: Path):
+    where = (f"the last good checkpoint is step {last_checkpoint} in {workdir / 'checkpoints' / 'latest'}. "
+             if last_checkpoint is not None else "no checkpoint was written yet. ")
+    return NonFiniteLossError(
+        f"stopped after {count} consecutive non-finite training steps (last: step {step}, scenes "
+        f"{', '.join(names)}). Parameters were not updated by those steps; {where}Check the data "
+        "(nerfrpn data validate) and its density convention, or lower config.optim.lr; raise "
+        "config.train.max_consecutive_nonfinite to tolerate more."
+    )
+
+
 def train(
     config,
     workdir,
@@ -178,188 +251,174 @@ def train(
 
     Raises:
       NonFiniteLossError: ``config.train.max_consecutive_nonfinite`` consecutive non-finite steps.
-      ValueError / FileNotFoundError: a bad config, dataset or workdir (clear message).
+      TrainSetupError: a config, workdir or batch geometry that cannot work (clear message).
+      nerfrpn_jax.data.layout.DatasetError: missing or malformed data.
     """
-    from tqdm import tqdm
-
     from nerfrpn_jax.train.checkpoint import RunCheckpoints
 
-    workdir = Path(workdir)
-    workdir.mkdir(parents=True, exist_ok=True)
+    if not config.data.root:
+        raise TrainSetupError("set the dataset directory: --config.data.root=DIR")
     # pmap over all devices of all processes unless a (single-process) subset is asked for:
     # an explicit device list would confine the collectives to this process.
     pmap_devices = list(devices) if devices else None
     if pmap_devices is not None and jax.process_count() > 1:
         raise TrainSetupError("an explicit device list is only supported in a single-process run")
-    devices = pmap_devices or jax.local_devices()
-    local_devices = len(devices)
-    process_index, process_count = jax.process_index(), jax.process_count()
-    is_main = process_index == 0
-    tc, dc = config.train, config.data
-
-    if not dc.root:
-        raise TrainSetupError("set the dataset directory: --config.data.root=DIR")
-    augment = step_lib.augment_kwargs(config.augment)
-    rot90 = augment is not None and augment["p_rot90"] > 0
-    train_names = input_pipeline.load_split_names(dc.root, dc.split_file, dc.train_split)
-    train_info = input_pipeline.scan_split(
-        dc.root, train_names, pad_multiple=dc.pad_multiple, square_xy=rot90,
-        pad_shape=tuple(dc.pad_shape) if dc.pad_shape else None, max_boxes=dc.max_boxes,
-    )
-    eval_info = None
-    if config.eval.every_epochs > 0 or config.eval.at_end:
-        eval_names = input_pipeline.load_split_names(dc.root, dc.split_file, dc.eval_split)
-        if eval_names:
-            eval_info = input_pipeline.scan_split(
-                dc.root, eval_names, pad_multiple=dc.pad_multiple, max_boxes=dc.max_boxes,
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    checkpoints = RunCheckpoints(workdir, keep=config.train.keep_checkpoints, best_metric=config.eval.best_metric)
+    try:
+        if checkpoints.latest_step() is not None and not resume:
+            raise TrainSetupError(
+                f"{workdir} already holds checkpoints (latest step {checkpoints.latest_step()}): "
+                "pass --resume to continue that run, or use a new --workdir"
             )
-        else:
-            log.warning("split %r is empty: no evaluation", dc.eval_split)
-    source = source or input_pipeline.SceneSource(dc.root, density=dc.density, cache_size=dc.cache_scenes)
-    try:
-        batches = input_pipeline.TrainBatches(
-            source, train_info, seed=dc.shuffle_seed, global_batch=tc.batch_size, process_index=process_index,
-            process_count=process_count, local_devices=local_devices, prefetch=dc.prefetch, workers=dc.workers,
-        )
-        num_steps = total_steps(tc, batches.steps_per_epoch)
-    except ValueError as e:
-        raise TrainSetupError(str(e)) from e
-
-    if model is None:
-        from nerfrpn_jax.train.model import build_trainable
-
-        model = build_trainable(config)
-    tx = optim.make_optimizer(config.optim)
-    schedule = optim.make_schedule(config.optim, num_steps)
-    example = _first_device(batches.batch(0).arrays)
-    state = create_train_state(model, tx, example, config.seed)
-
-    checkpoints = RunCheckpoints(workdir, keep=tc.keep_checkpoints, best_metric=config.eval.best_metric)
-    best_value, best_step = None, None
-    if checkpoints.latest_step() is not None and not resume:
-        raise TrainSetupError(
-            f"{workdir} already holds checkpoints (latest step {checkpoints.latest_step()}): "
-            "pass --resume to continue that run, or use a new --workdir"
-        )
-    if resume and checkpoints.latest_step() is not None:
-        host_state, meta = checkpoints.restore_latest(to_host(state))
-        state = jax.tree.map(np.asarray, host_state)
-        best_value, best_step = meta.get("best_value"), meta.get("best_step")
-    saved_config = workdir / "config.json"
-    if resume and saved_config.is_file():
-        import json
-
-        changes = config_utils.config_differences(
-            json.loads(saved_config.read_text()), json.loads(config_utils.config_to_json(config)))
-        for line in changes:
-            log.warning("config changed on resume: %s", line)
-    if is_main:
-        config_utils.write_config(config, saved_config)
-
-    start = int(state.step)
-    logger = _Logger(workdir, is_main, purge_step=start if start > 0 else None)
-    log.info(
-        "%s; %d train scenes padded to %s (max %d boxes), %d steps/epoch, steps %d -> %d, "
-        "global batch %d on %d process(es) x %d device(s)%s",
-        model.description or "model", len(train_info), train_info.pad_shape, train_info.max_boxes,
-        batches.steps_per_epoch, start, num_steps, tc.batch_size, process_count, local_devices,
-        f", resumed from step {start}" if start else "",
-    )
-
-    p_state = replicate(state, devices, axis_name=step_lib.AXIS_NAME)
-    p_train = step_lib.pmap_train_step(
-        step_lib.make_train_step(model, tx, schedule, augment=augment), devices=pmap_devices)
-    p_predict = jax.pmap(step_lib.make_predict_step(model), axis_name=step_lib.AXIS_NAME, devices=pmap_devices)
-    eval_every = int(config.eval.every_epochs) * batches.steps_per_epoch
-    evaluations = []
-
-    def host_state():
-        return unreplicate_to_host(p_state)
-
-    def save_latest(step: int):
-        checkpoints.save_latest(step, host_state(), {"step": step, "best_value": best_value, "best_step": best_step})
-
-    consecutive_bad = 0
-    window: list[dict] = []
-    bar = tqdm(total=num_steps, initial=start, disable=not (progress and is_main), dynamic_ncols=True,
-               desc="train", unit="step")
-    timer_start, timed_steps = None, 0
-    try:
-        for step, batch in batches.iterate(start, num_steps):
-            p_state, metrics = p_train(p_state, batch.arrays)
-            metrics = jax.device_get(metrics)
-            done = step + 1
-            if timer_start is None:  # the first step includes compilation
-                timer_start = time.perf_counter()
-            else:
-                timed_steps += 1
-            scalars = _scalar_metrics(_first_device(metrics))
-            if not bool(metrics["finite"][0]):
-                consecutive_bad += 1
-                bad_inputs = [n for dev, ok in zip(batch.names, metrics["input_finite"]) for n, o in zip(dev, ok)
-                              if n and not o]
-                where = f"process {process_index}: " if process_count > 1 else ""
-                log.warning(
-                    "%sstep %d: non-finite loss %s on scenes %s%s; update skipped (%d consecutive, limit %d)",
-                    where, step, scalars["loss"], ", ".join(batch.flat_names()),
-                    f" (non-finite input grid: {', '.join(bad_inputs)})" if bad_inputs else "",
-                    consecutive_bad, tc.max_consecutive_nonfinite,
-                )
-                logger.scalars("train", {"nonfinite_steps": consecutive_bad}, done)
-                if consecutive_bad >= tc.max_consecutive_nonfinite:
-                    last = checkpoints.latest_step()
-                    raise NonFiniteLossError(
-                        f"stopped after {consecutive_bad} consecutive non-finite training steps (last: step {step}, "
-                        f"scenes {', '.join(batch.flat_names())}). Parameters were not updated by those steps; "
-                        + (f"the last good checkpoint is step {last} in {workdir / 'checkpoints' / 'latest'}. "
-                           if last is not None else "no checkpoint was written yet. ")
-                        + "Check the data (nerfrpn data validate) and the density convention, or lower "
-                        "config.optim.lr; raise config.train.max_consecutive_nonfinite to tolerate more."
-                    )
-            else:
-                consecutive_bad = 0
-                window.append(scalars)
-
-            rate = timed_steps / (time.perf_counter() - timer_start) if timed_steps else float("nan")
-            bar.set_postfix({k: f"{v:.4g}" for k, v in scalars.items() if k not in ("lr", "grad_norm")}
-                            | {"steps/s": f"{rate:.3g}"}, refresh=False)
-            bar.update(1)
-            if window and (done % tc.log_every_steps == 0 or done == num_steps):
-                mean = {k: float(np.mean([w[k] for w in window])) for k in window[0]}
-                logger.scalars("train", mean | {"steps_per_sec": rate}, done)
-                log.info("step %d: %s, %.3g steps/s", done,
-                         ", ".join(f"{k} {v:.4g}" for k, v in mean.items()), rate)
-                window = []
-
-            evaluate_now = eval_info is not None and (
-                (eval_every > 0 and done % eval_every == 0) or (done == num_steps and config.eval.at_end))
-            if evaluate_now:
-                metrics_eval = evaluate(
-                    p_predict, p_state, eval_info, source, local_devices=local_devices,
-                    per_device=config.eval.batch_per_device, eval_config=config.eval)
-                evaluations.append((done, metrics_eval))
-                headline = _headline(metrics_eval)
-                logger.scalars("eval", headline, done)
-                value = metrics_eval.get(config.eval.best_metric)
-                log.info("step %d: eval on %s (%d scenes): %s", done, dc.eval_split, len(eval_info),
-                         ", ".join(f"{k} {v:.4f}" for k, v in headline.items()))
-                if consecutive_bad == 0 and checkpoints.is_improvement(value, best_value):
-                    best_value, best_step = float(value), done
-                    checkpoints.save_best(done, host_state(), {"step": done, "best_value": best_value,
-                                                              "best_step": best_step, "metrics": headline})
-                    log.info("step %d: new best %s %.4f", done, config.eval.best_metric, best_value)
-            checkpoint_now = (tc.checkpoint_every_steps > 0 and done % tc.checkpoint_every_steps == 0) \
-                or done == num_steps or evaluate_now
-            if checkpoint_now:
-                if consecutive_bad == 0:
-                    save_latest(done)
-                else:
-                    log.warning("step %d: checkpoint skipped during a run of non-finite steps", done)
+        setup = _prepare(config, source=source, model=model,
+                         local_devices=len(pmap_devices or jax.local_devices()))
+        return _Run(config, workdir, setup, checkpoints, pmap_devices, resume).loop(progress)
     finally:
-        bar.close()
-        logger.close()
         checkpoints.close()
-    final = host_state()
-    log.info("finished at step %d%s", int(final.step),
-             f"; best {config.eval.best_metric} {best_value:.4f} at step {best_step}" if best_value is not None else "")
-    return TrainResult(state=final, step=int(final.step), evaluations=evaluations, workdir=workdir)
+
+
+class _Run:
+    """One call of `train`: the replicated state and the loop around the pmapped steps."""
+
+    def __init__(self, config, workdir: Path, setup: _Setup, checkpoints, pmap_devices, resume: bool):
+        self.config, self.workdir, self.setup, self.checkpoints = config, workdir, setup, checkpoints
+        self.is_main = jax.process_index() == 0
+        self.best_value, self.best_step = None, None
+        self.evaluations: list = []
+        self.consecutive_bad = 0
+        state = self._initial_state(resume)
+        self._write_config(resume)
+        self.start = int(state.step)
+        devices = pmap_devices or jax.local_devices()
+        self.local_devices = len(devices)
+        self.p_state = replicate(state, devices, axis_name=step_lib.AXIS_NAME)
+        self.p_train = step_lib.pmap_train_step(
+            step_lib.make_train_step(setup.model, setup.tx, setup.schedule, augment=setup.augment),
+            devices=pmap_devices)
+        self.p_predict = jax.pmap(step_lib.make_predict_step(setup.model), axis_name=step_lib.AXIS_NAME,
+                                  devices=pmap_devices)
+
+    def _initial_state(self, resume: bool) -> TrainState:
+        s, seed = self.setup, self.config.seed
+        if resume and self.checkpoints.latest_step() is not None:
+            # the restore target only needs shapes and dtypes: no initialisation is run
+            abstract = jax.eval_shape(lambda: create_train_state(s.model, s.tx, s.example, seed))
+            target = jax.tree.map(lambda x: np.zeros(x.shape, x.dtype), abstract)
+            state, meta = self.checkpoints.restore_latest(target)
+            self.best_value, self.best_step = meta.get("best_value"), meta.get("best_step")
+            return state
+        if resume:
+            log.info("no checkpoint in %s: starting from scratch", self.workdir)
+        return create_train_state(s.model, s.tx, s.example, seed)
+
+    def _write_config(self, resume: bool) -> None:
+        path = self.workdir / "config.json"
+        if resume and path.is_file():
+            old = json.loads(path.read_text())
+            for line in config_utils.config_differences(old, json.loads(config_utils.config_to_json(self.config))):
+                log.warning("config changed on resume: %s", line)
+        if self.is_main:
+            config_utils.write_config(self.config, path)
+
+    def host_state(self) -> TrainState:
+        return unreplicate_to_host(self.p_state)
+
+    def loop(self, progress: bool) -> TrainResult:
+        from tqdm import tqdm
+
+        s, tc = self.setup, self.config.train
+        logger = _Logger(self.workdir, self.is_main, purge_step=self.start if self.start > 0 else None)
+        log.info(
+            "%s; %d train scenes padded to %s (max %d boxes), %d steps/epoch, steps %d -> %d, "
+            "global batch %d on %d process(es) x %d device(s)%s",
+            s.model.description or "model", len(s.train_info), s.train_info.pad_shape, s.train_info.max_boxes,
+            s.batches.steps_per_epoch, self.start, s.num_steps, tc.batch_size, jax.process_count(),
+            self.local_devices, f", resumed from step {self.start}" if self.start else "",
+        )
+        bar = tqdm(total=s.num_steps, initial=self.start, disable=not (progress and self.is_main),
+                   dynamic_ncols=True, desc="train", unit="step")
+        window: list[dict] = []
+        timer_start, timed_steps = None, 0
+        try:
+            for step, batch in s.batches.iterate(self.start, s.num_steps):
+                self.p_state, metrics = self.p_train(self.p_state, batch.arrays)
+                metrics = jax.device_get(metrics)
+                done = step + 1
+                if timer_start is None:  # the first step includes compilation
+                    timer_start = time.perf_counter()
+                else:
+                    timed_steps += 1
+                rate = timed_steps / (time.perf_counter() - timer_start) if timed_steps else float("nan")
+                scalars = _scalar_metrics(_first_device(metrics))
+                if bool(metrics["finite"][0]):
+                    self.consecutive_bad = 0
+                    window.append(scalars)
+                else:
+                    self._on_nonfinite(step, batch, metrics, scalars, logger)
+                bar.set_postfix({k: f"{v:.4g}" for k, v in scalars.items() if k not in ("lr", "grad_norm")}
+                                | {"steps/s": f"{rate:.3g}"}, refresh=False)
+                bar.update(1)
+                if window and (done % tc.log_every_steps == 0 or done == s.num_steps):
+                    mean = {k: float(np.mean([w[k] for w in window])) for k in window[0]}
+                    logger.scalars("train", mean | {"steps_per_sec": rate}, done)
+                    log.info("step %d: %s, %.3g steps/s", done, ", ".join(f"{k} {v:.4g}" for k, v in mean.items()),
+                             rate)
+                    window = []
+                evaluated = self._maybe_evaluate(done, logger)
+                if evaluated or done == s.num_steps or (
+                        tc.checkpoint_every_steps > 0 and done % tc.checkpoint_every_steps == 0):
+                    self._save_latest(done)
+        finally:
+            bar.close()
+            logger.close()
+        final = self.host_state()
+        log.info("finished at step %d%s", int(final.step),
+                 f"; best {self.config.eval.best_metric} {self.best_value:.4f} at step {self.best_step}"
+                 if self.best_value is not None else "")
+        return TrainResult(state=final, step=int(final.step), evaluations=self.evaluations, workdir=self.workdir)
+
+    def _on_nonfinite(self, step: int, batch, metrics: dict, scalars: dict, logger: _Logger) -> None:
+        limit = self.config.train.max_consecutive_nonfinite
+        self.consecutive_bad += 1
+        names = batch.flat_names()
+        bad_inputs = [n for dev_names, ok in zip(batch.names, metrics["input_finite"])
+                      for n, o in zip(dev_names, ok) if n and not o]
+        log.warning(
+            "%sstep %d: non-finite loss %s on scenes %s%s; update skipped (%d consecutive, limit %d)",
+            f"process {jax.process_index()}: " if jax.process_count() > 1 else "", step, scalars["loss"],
+            ", ".join(names), f" (non-finite input grid: {', '.join(bad_inputs)})" if bad_inputs else "",
+            self.consecutive_bad, limit,
+        )
+        logger.scalars("train", {"nonfinite_steps": self.consecutive_bad}, step + 1)
+        if self.consecutive_bad >= limit:
+            raise _nonfinite_error(self.consecutive_bad, step, names, self.checkpoints.latest_step(), self.workdir)
+
+    def _maybe_evaluate(self, done: int, logger: _Logger) -> bool:
+        s, ec = self.setup, self.config.eval
+        every = int(ec.every_epochs) * s.batches.steps_per_epoch
+        if s.eval_info is None or not ((every > 0 and done % every == 0) or (done == s.num_steps and ec.at_end)):
+            return False
+        metrics = evaluate(self.p_predict, self.p_state, s.eval_info, s.source, local_devices=self.local_devices,
+                           per_device=ec.batch_per_device, eval_config=ec)
+        self.evaluations.append((done, metrics))
+        headline = _headline(metrics)
+        logger.scalars("eval", headline, done)
+        log.info("step %d: eval on %s (%d scenes): %s", done, self.config.data.eval_split, len(s.eval_info),
+                 ", ".join(f"{k} {v:.4f}" for k, v in headline.items()))
+        value = metrics.get(ec.best_metric)
+        if self.consecutive_bad == 0 and self.checkpoints.is_improvement(value, self.best_value):
+            self.best_value, self.best_step = float(value), done
+            self.checkpoints.save_best(done, self.host_state(), self._meta(done) | {"metrics": headline})
+            log.info("step %d: new best %s %.4f", done, ec.best_metric, self.best_value)
+        return True
+
+    def _meta(self, step: int) -> dict:
+        return {"step": step, "best_value": self.best_value, "best_step": self.best_step}
+
+    def _save_latest(self, done: int) -> None:
+        if self.consecutive_bad:
+            log.warning("step %d: no checkpoint during a run of non-finite steps", done)
+            return
+        self.checkpoints.save_latest(done, self.host_state(), self._meta(done))

@@ -96,10 +96,10 @@ def unreplicate_to_host(tree):
     """The first local device's copy of a replicated pytree (leading device axis), as host
     numpy arrays. Each device holds a (1, ...) slice; only that one slice is copied."""
 
-    def first(x):
+    def first(x):  # [0, ...] keeps scalars as 0-d arrays (not numpy scalars)
         if hasattr(x, "addressable_shards"):
-            return np.asarray(x.addressable_shards[0].data)[0]
-        return np.asarray(x)[0]
+            return np.asarray(x.addressable_shards[0].data)[0, ...]
+        return np.asarray(x)[0, ...]
 
     return jax.tree.map(first, tree)
 

@@ -114,7 +114,7 @@ def make_train_step(
         metrics = {
             "loss": loss,
             "parts": parts,
-            "grad_norm": optax.global_norm(grads),
+            "grad_norm": optax.tree.norm(grads),
             "lr": lr,
             "finite": finite,
             "input_finite": jnp.all(jnp.isfinite(batch["grid"]), axis=tuple(range(1, batch["grid"].ndim))),

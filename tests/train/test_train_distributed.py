@@ -1,0 +1,41 @@
+"""Multi-process settings from flags and the environment (the real 2-process run is in
+test_train_parallel.py)."""
+
+from __future__ import annotations
+
+import pytest
+
+from nerfrpn_jax.train.distributed import resolve_settings
+
+
+def test_single_process_needs_nothing():
+    s = resolve_settings(environ={})
+    assert not s.multi_process and s.num_processes is None
+
+
+def test_flags_override_the_environment():
+    env = {"JAX_COORDINATOR_ADDRESS": "10.0.0.1:1234", "JAX_NUM_PROCESSES": "4", "JAX_PROCESS_ID": "3",
+           "JAX_LOCAL_DEVICE_IDS": "0,1"}
+    s = resolve_settings(environ=env)
+    assert (s.coordinator_address, s.num_processes, s.process_id, s.local_device_ids) == ("10.0.0.1:1234", 4, 3, (0, 1))
+    s = resolve_settings(coordinator_address="h:1", num_processes=2, process_id=0, local_device_ids="2", environ=env)
+    assert (s.coordinator_address, s.num_processes, s.process_id, s.local_device_ids) == ("h:1", 2, 0, (2,))
+    assert s.multi_process
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(num_processes=2, process_id=0), "need --coordinator-address"),
+    (dict(num_processes=2, coordinator_address="h:1"), "need --process-id"),
+    (dict(num_processes=2, process_id=2, coordinator_address="h:1"), r"must lie in \[0, 2\)"),
+    (dict(process_id=1), "single process"),
+    (dict(num_processes="two"), "must be an integer"),
+    (dict(local_device_ids="a,b", num_processes=1), "comma-separated integers"),
+    (dict(cluster_detection="slurm"), "'none' or 'auto'"),
+])
+def test_incomplete_settings_fail_clearly(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        resolve_settings(environ={}, **kwargs)
+
+
+def test_auto_detection_defers_to_jax():
+    assert resolve_settings(cluster_detection="auto", environ={}).multi_process
