@@ -32,7 +32,6 @@ into one component and one box; ``opening_radius`` helps only with thin contacts
 from __future__ import annotations
 
 import dataclasses
-import functools
 
 import numpy as np
 
@@ -213,22 +212,6 @@ def component_box(coords: np.ndarray, pad_voxels: float) -> np.ndarray:
     )
 
 
-@functools.cache
-def _jit_canonicalize():
-    import jax
-
-    return jax.jit(canonicalize_boxes)
-
-
-def _canonical(boxes: np.ndarray) -> np.ndarray:
-    """`canonicalize_boxes`, jit-compiled on rows padded to a power of two (it compiles once
-    per shape, and every scene has its own count)."""
-    n = len(boxes)
-    padded = np.zeros((max(16, 1 << max(n - 1, 0).bit_length()), BOX_DIM), np.float32)
-    padded[:n] = boxes
-    return np.asarray(_jit_canonicalize()(padded), np.float32)[:n]
-
-
 def _components(occupied: np.ndarray, config: ThresholdConfig) -> list[np.ndarray]:
     """(K_i, 3) voxel indices of each kept component (module doc, steps 3-4).
 
@@ -298,7 +281,7 @@ def threshold_detect(alpha, config: ThresholdConfig = ThresholdConfig()) -> Thre
     labels = np.zeros(alpha.shape, np.int32)
     for rank, i in enumerate(order, start=1):
         labels[tuple(components[i].T)] = rank
-    boxes = _canonical(boxes[order])
+    boxes = np.asarray(canonicalize_boxes(boxes[order]), np.float32).reshape(-1, BOX_DIM)
     return ThresholdResult(boxes, scores[order].astype(np.float32), labels, structure)
 
 

@@ -22,6 +22,7 @@ from), as are the R, G, B channels.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import jax
@@ -121,16 +122,22 @@ def plan_resampling(
 
 
 def resample_grid(grid, plan: Resampling):
-    """Resamples a (W, L, H, C) grid per ``plan`` (jit-able; ``plan`` static).
+    """Resamples a (W, L, H, C) grid per ``plan`` (jit-compiled once per shape and plan;
+    usable inside other jitted functions).
 
     Returns:
       (W', L', H', C) float32 with ``(W', L', H') = plan.output_shape``.
     """
     grid = jnp.asarray(grid, jnp.float32)
-    if tuple(grid.shape[:3]) != plan.input_shape:
-        raise ValueError(f"resample_grid: grid shape {grid.shape[:3]} differs from the plan's {plan.input_shape}")
+    if grid.ndim != 4 or tuple(grid.shape[:3]) != plan.input_shape:
+        raise ValueError(f"resample_grid: grid shape {grid.shape} does not match the plan's {plan.input_shape} + (C,)")
     if plan.identity:
         return grid
+    return _resample(grid, plan)
+
+
+@functools.partial(jax.jit, static_argnames="plan")
+def _resample(grid, plan: Resampling):
     # Zeros around the grid, so that voxels past its faces blend with empty space.
     pad = int(math.ceil(1.0 / plan.scale)) + 2
     padded = jnp.pad(grid, ((pad, pad), (pad, pad), (pad, pad), (0, 0)))

@@ -1,7 +1,7 @@
 """The threshold baseline on synthetic solids: recovery, yaw, room structure, known weaknesses.
 
-Grids are rasterised here with an independent point-in-box test (4^3 samples per voxel, in
-the box's own frame), not with the detector's code.
+Grids are rasterised by `detect_helpers.rasterise`, an independent point-in-box test (4^3
+samples per voxel, in the box's own frame), not by the detector's code.
 """
 
 import numpy as np
@@ -9,37 +9,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from nerfrpn_jax.boxes import rotated_iou_3d
+from detect_helpers import iou_matrix, rasterise, room
 from nerfrpn_jax.detect.baseline import (
     ThresholdConfig,
     min_area_rectangle,
     structure_mask,
     threshold_detect,
 )
-
-SUPERSAMPLE = 4
-
-
-def rasterise(boxes, shape):
-    """(W, L, H) alpha = fraction of each voxel's sub-samples inside any box (voxel units)."""
-    offsets = (np.arange(SUPERSAMPLE) + 0.5) / SUPERSAMPLE
-    alpha = np.zeros(shape, np.float32)
-    for x, y, z, w, l, h, theta in boxes:
-        lo = np.floor([x - (w + l) / 2, y - (w + l) / 2, z - h / 2]).astype(int).clip(0)
-        hi = np.minimum(np.ceil([x + (w + l) / 2, y + (w + l) / 2, z + h / 2]).astype(int), shape)
-        idx = [np.arange(a, b) for a, b in zip(lo, hi)]
-        pts = [(i[:, None] + offsets[None]).reshape(-1) for i in idx]
-        px, py, pz = np.meshgrid(*pts, indexing="ij")
-        c, s = np.cos(theta), np.sin(theta)
-        u = (px - x) * c + (py - y) * s
-        v = -(px - x) * s + (py - y) * c
-        inside = (np.abs(u) <= w / 2) & (np.abs(v) <= l / 2) & (np.abs(pz - z) <= h / 2)
-        n = [len(i) for i in idx]
-        frac = inside.reshape(n[0], SUPERSAMPLE, n[1], SUPERSAMPLE, n[2], SUPERSAMPLE).mean(axis=(1, 3, 5))
-        region = alpha[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
-        np.maximum(region, frac, out=region)
-    return alpha
-
 
 # Well separated yawed solids in a 64 x 64 x 32 grid (voxels), w != l so yaw is defined mod pi.
 SOLIDS = np.array([
@@ -48,12 +24,6 @@ SOLIDS = np.array([
     [20.0, 46.0, 12.0, 12.0, 8.0, 16.0, 1.2],
     [46.0, 46.0, 5.0, 9.0, 6.0, 6.0, 0.0],
 ], np.float32)
-
-
-def iou_matrix(pred, gt, rows=8):
-    """rotated_iou_3d on inputs padded to a fixed shape (one compilation for the module)."""
-    pad = lambda b: np.concatenate([b, np.repeat(b[:1], rows - len(b), axis=0)])  # noqa: E731
-    return np.asarray(rotated_iou_3d(pad(pred), pad(gt)))[: len(pred), : len(gt)]
 
 
 def best_iou(pred, gt):
@@ -83,21 +53,6 @@ def test_recovers_yawed_solids():
     volumes = np.prod(SOLIDS[:, 3:6], axis=1)
     assert np.all(np.diff(volumes[np.argsort(match)]) < 0)
     np.testing.assert_allclose(result.scores.sum(), alpha[alpha > 0.3].sum(), rtol=1e-5)
-
-
-def room(shape=(64, 64, 32), ceiling=True):
-    """Floor (2 slices), 4 walls (2 voxels thick) with a window hole, a baseboard ring that
-    touches objects, and optionally a ceiling."""
-    alpha = np.zeros(shape, np.float32)
-    alpha[:, :, :2] = 1.0
-    top = shape[2] - 2 if ceiling else shape[2] - 3
-    alpha[:2, :, :top] = alpha[-2:, :, :top] = 1.0
-    alpha[:, :2, :top] = alpha[:, -2:, :top] = 1.0
-    alpha[:2, 20:30, 12:20] = 0.0  # a window
-    if ceiling:
-        alpha[:, :, -2:] = 1.0
-    alpha[2, 2:-2, 2] = alpha[-3, 2:-2, 2] = alpha[2:-2, 2, 2] = alpha[2:-2, -3, 2] = 1.0  # baseboards
-    return alpha
 
 
 @pytest.mark.parametrize("ceiling", [True, False])
