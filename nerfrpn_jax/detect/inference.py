@@ -20,7 +20,7 @@ per shape, so compile time is reported apart from run time):
 1. ``resample``: to the training voxel scale (`nerfrpn_jax.detect.resample`), when the
    grid's longest side differs from ``data.max_res`` by more than 5 %;
 2. zero padding at the high end to a multiple of the coarsest stride (32) with a validity
-   mask (`nerfrpn_jax.models.padding`);
+   mask (`nerfrpn_jax.data.batching.pad_batch`);
 3. ``backbone_head``: ``Detector.apply`` (inference mode: batch-norm running averages);
 4. ``postprocess``: `nerfrpn_jax.models.postprocess` as in `detector.predict` (reference
    notes section 6: top-k per level, sigmoid scores, out-of-scene and tiny boxes dropped
@@ -307,28 +307,33 @@ def level0_objectness(detector, outputs, mask) -> jax.Array:
 
 
 def _pad(grid, multiple: int):
-    """(W, L, H, C) -> padded (1, W', L', H', C) and mask (1, W', L', H')."""
-    from nerfrpn_jax.models.padding import pad_to_multiple
+    """(W, L, H, C) -> zero-padded (1, W', L', H', C) and mask (1, W', L', H') with W', L',
+    H' multiples of ``multiple`` (host numpy, `nerfrpn_jax.data.batching.pad_batch`)."""
+    from nerfrpn_jax.data.batching import pad_batch
 
-    return pad_to_multiple(grid[None], None, multiple)
+    batch = pad_batch([(np.asarray(grid, np.float32), np.zeros((0, 7), np.float32))], multiple=multiple)
+    return batch.grid, batch.mask
 
 
-class _Stages:
-    """Ahead-of-time compiled functions, one per (stage, input shapes), with timings."""
+# Compiled stages shared by every ModelMethod of the process, keyed by (detector config,
+# stage, static arguments, argument shapes): a second checkpoint of the same architecture,
+# or a second scene of the same padded shape, compiles nothing.
+_COMPILED: dict = {}
 
-    def __init__(self):
-        self._compiled = {}
 
-    def run(self, name: str, fn, *args, static=()):
-        key = (name, static, tuple((tuple(np.shape(a)), str(getattr(a, "dtype", ""))) for a in jax.tree.leaves(args)))
-        compile_s = 0.0
-        if key not in self._compiled:
-            t0 = time.perf_counter()
-            self._compiled[key] = jax.jit(fn).lower(*args).compile()
-            compile_s = time.perf_counter() - t0
+def _run_stage(key, fn, *args) -> tuple[object, float, float]:
+    """(output, run seconds, compile seconds) of ``fn(*args)`` compiled ahead of time once
+    per ``key`` and argument shapes."""
+    shapes = tuple((tuple(np.shape(a)), str(getattr(a, "dtype", ""))) for a in jax.tree.leaves(args))
+    key = (*key, shapes)
+    compile_s = 0.0
+    if key not in _COMPILED:
         t0 = time.perf_counter()
-        out = jax.block_until_ready(self._compiled[key](*args))
-        return out, time.perf_counter() - t0, compile_s
+        _COMPILED[key] = jax.jit(fn).lower(*args).compile()
+        compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(_COMPILED[key](*args))
+    return out, time.perf_counter() - t0, compile_s
 
 
 class ModelMethod:
@@ -341,7 +346,6 @@ class ModelMethod:
         self.model = model
         self.input_scale = input_scale
         self.tolerance = tolerance
-        self._stages = _Stages()
         detector = model.detector
         self._forward = lambda variables, grid: detector.apply(variables, grid, False)
         self._post = lambda outputs, mask, sizes: (
@@ -365,8 +369,8 @@ class ModelMethod:
         timings = {}
         grid = jnp.asarray(item.grid, jnp.float32)
         if not plan.identity:
-            grid, timings["resample"], timings["resample_compile"] = self._stages.run(
-                "resample", lambda g: resample_grid(g, plan), grid, static=plan)
+            grid, timings["resample"], timings["resample_compile"] = _run_stage(
+                ("resample", plan), lambda g: resample_grid(g, plan), grid)
         return self._detect_resampled(grid, plan, item.frame, timings)
 
     def detect_field(self, field: FieldInput) -> tuple[GridInput, Proposals]:
@@ -381,18 +385,19 @@ class ModelMethod:
             return grid, resample_grid(grid, plan)
 
         timings = {}
-        (grid, resampled), timings["sampling"], timings["sampling_compile"] = self._stages.run(
-            "sample", sample, field.params, static=(plan, field.frame, field.field_config, field.delta))
+        key = ("sample", plan, field.frame, field.field_config, field.delta, field.directions.tobytes())
+        (grid, resampled), timings["sampling"], timings["sampling_compile"] = _run_stage(key, sample, field.params)
         item = GridInput(field.name, np.asarray(grid, np.float32), field.frame, "alpha", field.gt_boxes, field.source)
         return item, self._detect_resampled(resampled, plan, field.frame, timings)
 
     def _detect_resampled(self, grid, plan: Resampling, frame, timings: dict) -> Proposals:
-        padded, mask = _pad(grid, PAD_MULTIPLE)
-        outputs, timings["backbone_head"], timings["backbone_head_compile"] = self._stages.run(
-            "forward", self._forward, self.model.variables, padded)
+        padded, mask = _pad(grid, max(self.model.detector.strides))
+        config = self.model.detector.config
+        outputs, timings["backbone_head"], timings["backbone_head_compile"] = _run_stage(
+            ("forward", config), self._forward, self.model.variables, padded)
         sizes = jnp.asarray(plan.valid_size, jnp.float32)[None]
-        (props, heat), timings["postprocess"], timings["postprocess_compile"] = self._stages.run(
-            "postprocess", self._post, outputs, mask, sizes)
+        (props, heat), timings["postprocess"], timings["postprocess_compile"] = _run_stage(
+            ("postprocess", config), self._post, outputs, mask, sizes)
         valid = np.asarray(props["valid"][0])
         boxes = plan.boxes_to_input(np.asarray(props["boxes"][0])[valid])
         scores = np.asarray(props["scores"][0])[valid]

@@ -1,0 +1,141 @@
+"""The learned-detector path on a tiny randomly initialised model, saved in the checkpoint
+format of `nerfrpn_jax.train` (config.json + orbax checkpoints/best/<step>)."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from detect_helpers import rasterise, room, write_dataset
+from nerfrpn_jax.boxes import GridFrame
+from nerfrpn_jax.cli import main
+from nerfrpn_jax.detect import inference
+from nerfrpn_jax.detect.resample import plan_resampling, resample_grid
+from nerfrpn_jax.detect.sources import GridInput
+
+TRAINED_MAX_RES = 32
+
+
+def tiny_config():
+    from nerfrpn_jax.train.presets import cpu_config
+
+    c = cpu_config("fcos", "vgg19")
+    c.model.fpn_channels = 16
+    c.model.head_convs = 1
+    c.model.lowering = "lax"  # compiles fastest at this size
+    c.postprocess.pre_nms_top_k = 64
+    c.postprocess.post_nms_top_k = 32
+    c.postprocess.nms_iou = 0.3
+    c.data.max_res = TRAINED_MAX_RES
+    return c
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    """A workdir written like `nerfrpn train` writes one, with random variables."""
+    from nerfrpn_jax.train import config_utils, optim
+    from nerfrpn_jax.train.checkpoint import RunCheckpoints
+    from nerfrpn_jax.train.state import TrainState, to_host
+
+    workdir = tmp_path_factory.mktemp("tiny_workdir")
+    config = tiny_config()
+    model = inference.random_model(config, seed=3)
+    params = model.variables["params"]
+    model_state = {k: v for k, v in model.variables.items() if k != "params"}
+    tx = optim.make_optimizer(config.optim)
+    state = TrainState(step=jnp.int32(11), params=params, model_state=model_state, opt_state=tx.init(params),
+                       rng=jax.random.PRNGKey(0))
+    checkpoints = RunCheckpoints(workdir)
+    checkpoints.save_best(11, to_host(state), {"step": 11})
+    checkpoints.close()
+    config_utils.write_config(config, workdir / "config.json")
+    return workdir, model
+
+
+@pytest.fixture(scope="module")
+def method(checkpoint):
+    return inference.ModelMethod(inference.load_model(checkpoint[0]))
+
+
+def test_load_model_restores_the_saved_variables(checkpoint, method):
+    workdir, model = checkpoint
+    loaded = method.model
+    assert loaded.kind == "best" and loaded.step == 11 and loaded.trained_max_res == TRAINED_MAX_RES
+    assert not loaded.shipped
+    for a, b in zip(jax.tree.leaves(loaded.variables), jax.tree.leaves(model.variables)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    again = inference.load_model(workdir / "checkpoints" / "best" / "11")
+    assert again.path == loaded.path
+
+
+def scene_grid(shape):
+    boxes = np.array([[shape[0] * 0.3, shape[1] * 0.4, 2 + shape[2] * 0.2, shape[0] * 0.25, shape[1] * 0.15,
+                       shape[2] * 0.4, 0.4]], np.float32)
+    alpha = np.maximum(room(shape), rasterise(boxes, shape))
+    rgb = np.full(shape + (3,), 0.5, np.float32)
+    return np.concatenate([rgb, alpha[..., None]], -1), boxes
+
+
+def test_model_boxes_map_back_from_the_trained_scale(method):
+    """A grid twice the trained scale is resampled by 1/2; the proposals are those of the
+    model on the resampled grid, with centres and sizes doubled and theta kept."""
+    grid, _ = scene_grid((64, 56, 32))
+    frame = GridFrame((0.0, 0.0, 0.0), (6.4, 5.6, 3.2), (64, 56, 32))
+    big = method.detect(GridInput("big", grid, frame, "alpha"))
+    plan = plan_resampling(grid.shape[:3], TRAINED_MAX_RES)
+    assert plan.scale == 0.5 and big.info["resample_scale"] == 0.5
+    small_grid = np.asarray(resample_grid(grid, plan))
+    small = inference.ModelMethod(method.model, input_scale=1.0).detect(
+        GridInput("small", small_grid, plan.output_frame(frame), "alpha"))
+    assert len(big) == len(small) > 0
+    np.testing.assert_allclose(big.boxes[:, :6], 2 * small.boxes[:, :6], rtol=1e-6)
+    np.testing.assert_array_equal(big.boxes[:, 6], small.boxes[:, 6])
+    np.testing.assert_array_equal(big.scores, small.scores)
+    np.testing.assert_allclose(big.boxes_world(), small.boxes_world(), rtol=1e-5, atol=1e-5)
+    # boxes keep their centres inside the scene, scores are probabilities, the heat map covers the grid
+    assert np.all((big.boxes[:, :3] >= 0) & (big.boxes[:, :3] <= np.array(grid.shape[:3])))
+    assert np.all((big.scores > 0) & (big.scores <= 1)) and np.all(np.diff(big.scores) <= 0)
+    assert big.heatmap.values.shape == (8, 8) and big.heatmap.cell_voxels == 8.0
+    assert set(big.timings) >= {"resample", "backbone_head", "postprocess"}
+
+
+def test_postprocessing_equals_detector_predict(method):
+    """The separately compiled network + post-processing of `ModelMethod` give
+    `detector.predict`'s proposals (only `predict` compiles here: the stages are cached)."""
+    from nerfrpn_jax.models.detector import predict
+
+    grid, _ = scene_grid((32, 28, 16))
+    frame = GridFrame((0.0, 0.0, 0.0), (3.2, 2.8, 1.6), (32, 28, 16))
+    got = method.detect(GridInput("a", grid, frame, "alpha"))
+    assert got.timings["postprocess_compile"] == 0.0  # compiled by the previous test
+    padded, mask = inference._pad(grid, 32)
+    detector, variables = method.model.detector, method.model.variables
+    batch = {"grid": padded, "mask": mask, "sizes": np.array([[32.0, 28.0, 16.0]], np.float32)}
+    expected = jax.jit(lambda v, b: predict(detector, v, b))(variables, batch)
+    valid = np.asarray(expected["valid"][0])
+    order = np.argsort(-np.asarray(expected["scores"][0])[valid], kind="stable")
+    np.testing.assert_allclose(got.boxes, np.asarray(expected["boxes"][0])[valid][order], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(got.scores, np.asarray(expected["scores"][0])[valid][order], rtol=1e-6)
+
+
+def test_detect_cli_with_a_checkpoint(checkpoint, tmp_path, capsys):
+    workdir, _ = checkpoint
+    grid, boxes = scene_grid((32, 28, 16))
+    root = tmp_path / "data"
+    write_dataset(root, [("room_a", grid[..., 3], boxes, (0.0, 0.0, 0.0), (3.2, 2.8, 1.6))])
+    out = tmp_path / "det"
+    rc = main(["detect", "--features", str(root / "features" / "room_a.npz"), "--out", str(out),
+               "--checkpoint", str(workdir), "--quiet"])
+    assert rc == 0, capsys.readouterr().err
+    text = capsys.readouterr().out
+    assert f"checkpoint {workdir}" in text and "trained max-res 32" in text
+    record = json.loads((out / "proposals.json").read_text())
+    assert record["method"] == "model" and record["info"]["step"] == 11 and record["num_proposals"] > 0
+    assert record["info"]["resample_scale"] == 1.0
+    arrays = np.load(out / "proposals.npz")
+    frame = GridFrame(tuple(arrays["bbox_min"]), tuple(arrays["bbox_max"]), tuple(arrays["resolution"]))
+    np.testing.assert_allclose(arrays["boxes_world"], frame.voxel_to_world_boxes(arrays["boxes_voxel"]), atol=1e-5)
+    for name in ("topdown.png", "heatmap.png", "proposals.ply", "proposals.glb"):
+        assert (out / name).stat().st_size > 0
