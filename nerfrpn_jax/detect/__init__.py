@@ -1,0 +1,46 @@
+"""Detection for users: `nerfrpn eval`, `nerfrpn detect`, the threshold baseline.
+
+Modules: `baseline` (alpha threshold + room-structure removal + connected components,
+`ThresholdMethod`), `resample` (to a detector's training voxel scale and back),
+`inference` (checkpoint / shipped-model loading, `ModelMethod`: network and
+post-processing), `sources` (features files, NeRF runs, instant-ngp snapshots),
+`proposals` (the result type and its JSON / npz files), `visualize` (PNG pictures,
+.ply / .glb boxes), `evaluate` (a method over a dataset split, `evaluate_proposals`),
+`cli` (the two commands). Names below are imported lazily so that ``nerfrpn --help``
+does not pull in jax.
+"""
+
+import importlib
+
+_EXPORTS = {
+    "ThresholdConfig": "baseline",
+    "ThresholdMethod": "baseline",
+    "threshold_detect": "baseline",
+    "Resampling": "resample",
+    "plan_resampling": "resample",
+    "resample_grid": "resample",
+    "CheckpointError": "inference",
+    "ShippedModelMissing": "inference",
+    "SHIPPED_DIR": "inference",
+    "ModelMethod": "inference",
+    "load_model": "inference",
+    "GridInput": "sources",
+    "FieldInput": "sources",
+    "load_features": "sources",
+    "Proposals": "proposals",
+    "save_proposals": "proposals",
+    "evaluate_split": "evaluate",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name):
+    if name in _EXPORTS:
+        module = importlib.import_module(f"nerfrpn_jax.detect.{_EXPORTS[name]}")
+        return getattr(module, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__():
+    return __all__

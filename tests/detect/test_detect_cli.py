@@ -155,3 +155,26 @@ def test_missing_shipped_model_is_reported(dataset, tmp_path, capsys, monkeypatc
                          "--json", str(tmp_path / "m.json")], capsys)
     assert rc == 1 and "no shipped model is installed" in err and "--method threshold" in err
     assert not (tmp_path / "m.json").exists()
+
+
+def test_detect_ngp_snapshot_with_the_threshold_method(tmp_path, capsys):
+    """An instant-ngp snapshot (written by our exporter from a random field) is imported,
+    sampled on its box at --max-res and detected; the sampled grid is saved for reuse."""
+    import jax
+
+    from nerfrpn_jax.nerf import field as field_lib
+    from nerfrpn_jax.nerf import ngp_snapshot, train
+
+    config = train.default_field_config(np.array([-1.0, -1.0, 0.0]), np.array([1.0, 1.0, 1.0]), 0.05)
+    params = field_lib.init_field(jax.random.PRNGKey(0), config)
+    snapshot = tmp_path / "scene.ingp"
+    ngp_snapshot.export_snapshot(str(snapshot), params, config, density_grid=False)
+    out = tmp_path / "det"
+    rc = main(["detect", "--ngp", str(snapshot), "--max-res", "16", "--out", str(out), "--method", "threshold",
+               "--quiet"])
+    assert rc == 0, capsys.readouterr().err
+    record = json.loads((out / "proposals.json").read_text())
+    assert max(record["frame"]["resolution"]) == 16 and record["source"].startswith("instant-ngp snapshot")
+    sampled = np.load(out / "sampled_features.npz")
+    assert sampled["rgbsigma"].shape == tuple(record["frame"]["resolution"]) + (4,)
+    assert str(sampled["density_mode"]) == "alpha"

@@ -37,7 +37,7 @@ def checkpoint(tmp_path_factory):
     """A workdir written like `nerfrpn train` writes one, with random variables."""
     from nerfrpn_jax.train import config_utils, optim
     from nerfrpn_jax.train.checkpoint import RunCheckpoints
-    from nerfrpn_jax.train.state import TrainState, to_host
+    from nerfrpn_jax.train.state import TrainState
 
     workdir = tmp_path_factory.mktemp("tiny_workdir")
     config = tiny_config()
@@ -48,7 +48,7 @@ def checkpoint(tmp_path_factory):
     state = TrainState(step=jnp.int32(11), params=params, model_state=model_state, opt_state=tx.init(params),
                        rng=jax.random.PRNGKey(0))
     checkpoints = RunCheckpoints(workdir)
-    checkpoints.save_best(11, to_host(state), {"step": 11})
+    checkpoints.save_best(11, jax.tree.map(np.asarray, jax.device_get(state)), {"step": 11})
     checkpoints.close()
     config_utils.write_config(config, workdir / "config.json")
     return workdir, model
@@ -139,3 +139,23 @@ def test_detect_cli_with_a_checkpoint(checkpoint, tmp_path, capsys):
     np.testing.assert_allclose(arrays["boxes_world"], frame.voxel_to_world_boxes(arrays["boxes_voxel"]), atol=1e-5)
     for name in ("topdown.png", "heatmap.png", "proposals.ply", "proposals.glb"):
         assert (out / name).stat().st_size > 0
+
+
+def test_demo_quick_runs_end_to_end_with_a_checkpoint(checkpoint, tmp_path, capsys):
+    """`python -m nerfrpn_jax.demo --quick` with the tiny checkpoint: every stage runs and every
+    file is written (a 32-voxel room, the same padded shape as above, so nothing recompiles)."""
+    from nerfrpn_jax import demo
+
+    workdir, _ = checkpoint
+    out = tmp_path / "demo"
+    assert demo.main(["--out", str(out), "--quick", "--quiet", "--checkpoint", str(workdir)]) == 0
+    text = capsys.readouterr().out
+    assert "[5/5] summary" in text and f"learned detector: checkpoint {workdir}" in text
+    summary = json.loads((out / "demo_summary.json").read_text())
+    runs = {(r["method"], r["grid"]) for r in summary["results"]}
+    assert runs == {("threshold", "oracle"), ("threshold", "nerf"), ("model", "oracle"), ("model", "nerf")}
+    assert summary["what_ran"]["quick"] is True and len(summary["stages"]) == 5
+    assert (out / "nerf_grid" / "features" / "synth_00000.npz").is_file()
+    for folder in ("threshold_oracle", "model_nerf"):
+        for name in ("proposals.json", "proposals.npz", "topdown.png", "heatmap.png"):
+            assert (out / folder / name).is_file(), (folder, name)
