@@ -1,7 +1,7 @@
 """NeRF-RPN, anchor-free (FCOS) head on a ResNet-50 backbone + FPN, with the paper's training defaults.
 
   nerfrpn train --config configs/fcos_resnet50.py --workdir runs/fcos_resnet50 --config.data.root=DATA
-  nerfrpn train --config configs/fcos_resnet50.py:hypersim ...   (presets: front3d (default), hypersim, scannet)
+  nerfrpn train --config configs/fcos_resnet50.py:hypersim ...  (front3d (default), hypersim, scannet)
 """
 
 from nerfrpn_jax.train.presets import paper_config

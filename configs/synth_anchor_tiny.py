@@ -1,6 +1,7 @@
-"""CPU-sized anchor-based RPN + VGG19 on the synthetic rooms (see configs/synth_fcos_tiny.py).
+r"""CPU-sized anchor-based RPN + VGG19 on the synthetic rooms (see configs/synth_fcos_tiny.py).
 
-  nerfrpn train --config configs/synth_anchor_tiny.py --workdir runs/synth_anchor --config.data.root=data/synth
+  nerfrpn train --config configs/synth_anchor_tiny.py --workdir runs/synth_anchor \
+      --config.data.root=data/synth
 """
 
 from nerfrpn_jax.train.presets import cpu_config

@@ -5,9 +5,9 @@ Layout under the workdir::
     checkpoints/latest/<step>/   state (TrainState as host arrays) + meta (JSON)
     checkpoints/best/<step>/     the same, for the evaluation with the highest ``best_metric``
 
-The state is stored as its flax state dict (nested dicts of arrays), restored into the
-structure of a target state. ``meta`` holds host-side counters a resume needs (``consecutive_nonfinite``, ``best_value``,
-``best_step``, ``epoch``) and, for best checkpoints, the metrics that made them best.
+The state is stored as its flax state dict (nested dicts of arrays) and restored into the
+structure of a target state. ``meta`` holds what a resume needs besides the state (``step``,
+``best_value``, ``best_step``) and, for best checkpoints, the metrics that made them best.
 
 Atomicity: orbax writes each checkpoint into a temporary directory and renames it to
 ``<step>`` only when every item is complete, so a process killed mid-save leaves either the

@@ -53,17 +53,22 @@ def register(subparsers) -> None:
     # Let --config.KEY=VALUE items through the top-level parse_args (see _OverrideParser).
     parser.__class__ = _OverrideParser
     parser.add_argument("--config", required=True, metavar="FILE[:PRESET]",
-                        help="config file with get_config(), e.g. configs/fcos_vgg19.py or configs/fcos_vgg19.py:hypersim")
+                        help="config file with get_config(), e.g. configs/fcos_vgg19.py or "
+                             "configs/fcos_vgg19.py:hypersim")
     parser.add_argument("--workdir", help="run directory (required unless --print-config)")
-    parser.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in --workdir")
-    parser.add_argument("--print-config", action="store_true", help="print the resolved config as JSON and exit")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue from the latest checkpoint in --workdir")
+    parser.add_argument("--print-config", action="store_true",
+                        help="print the resolved config as JSON and exit")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    dist = parser.add_argument_group("multi-process (defaults from JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, "
-                                     "JAX_PROCESS_ID, JAX_LOCAL_DEVICE_IDS)")
-    dist.add_argument("--coordinator-address", default=None, metavar="HOST:PORT", help="process 0's address and a free port")
+    dist = parser.add_argument_group("multi-process (defaults from JAX_COORDINATOR_ADDRESS, "
+                                     "JAX_NUM_PROCESSES, JAX_PROCESS_ID, JAX_LOCAL_DEVICE_IDS)")
+    dist.add_argument("--coordinator-address", default=None, metavar="HOST:PORT",
+                      help="process 0's address and a free port")
     dist.add_argument("--num-processes", type=int, default=None, help="number of processes")
     dist.add_argument("--process-id", type=int, default=None, help="this process's id in [0, N)")
-    dist.add_argument("--local-device-ids", default=None, metavar="IDS", help="comma-separated local device ids")
+    dist.add_argument("--local-device-ids", default=None, metavar="IDS",
+                      help="comma-separated local device ids")
     dist.add_argument("--cluster-detection", choices=("none", "auto"), default="none",
                       help="'auto': let jax detect Slurm / Open MPI / TPU / Kubernetes settings")
     parser.set_defaults(func=run_train, config_overrides=[])

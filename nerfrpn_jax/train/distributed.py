@@ -93,8 +93,9 @@ def resolve_settings(
                            "--num-processes / " + ENV_NUM_PROCESSES),
         process_id=_int(process_id if process_id is not None else env.get(ENV_PROCESS_ID),
                         "--process-id / " + ENV_PROCESS_ID),
-        local_device_ids=_ids(local_device_ids if local_device_ids is not None else env.get(ENV_LOCAL_DEVICE_IDS),
-                              "--local-device-ids / " + ENV_LOCAL_DEVICE_IDS),
+        local_device_ids=_ids(
+            local_device_ids if local_device_ids is not None else env.get(ENV_LOCAL_DEVICE_IDS),
+            "--local-device-ids / " + ENV_LOCAL_DEVICE_IDS),
         cluster_detection=cluster_detection == "auto",
     )
     if settings.cluster_detection:

@@ -95,8 +95,8 @@ def _npz_member_shape(path: Path, key: str) -> tuple[int, ...] | None:
             return None
         with z.open(name) as f:
             major, _ = np.lib.format.read_magic(f)
-            read_header = np.lib.format.read_array_header_1_0 if major == 1 else np.lib.format.read_array_header_2_0
-            shape, _, _ = read_header(f)
+            fmt = np.lib.format
+            shape, _, _ = (fmt.read_array_header_1_0 if major == 1 else fmt.read_array_header_2_0)(f)
     return tuple(int(s) for s in shape)
 
 
@@ -185,7 +185,8 @@ def scan_split(
     if max_boxes > 0:
         if max_boxes < capacity:
             worst = names[int(np.argmax(counts))]
-            raise DatasetError(f"scene {worst} has {capacity} boxes, more than config.data.max_boxes={max_boxes}")
+            raise DatasetError(
+                f"scene {worst} has {capacity} boxes, more than config.data.max_boxes={max_boxes}")
         capacity = int(max_boxes)
     return SplitInfo(root, names, shapes, counts, tuple(int(v) for v in fixed), capacity)
 
@@ -326,9 +327,11 @@ class TrainBatches:
         self.workers = max(1, int(workers))
 
     def batch(self, step: int) -> HostBatch:
-        order = global_batch_indices(step, seed=self.seed, num_scenes=len(self.info), global_batch=self.global_batch)
+        order = global_batch_indices(step, seed=self.seed, num_scenes=len(self.info),
+                                     global_batch=self.global_batch)
         positions = np.arange(self.global_batch)[self._slice]
-        return make_host_batch(self.source, self.info, order[self._slice], positions, local_devices=self.local_devices)
+        return make_host_batch(self.source, self.info, order[self._slice], positions,
+                               local_devices=self.local_devices)
 
     def iterate(self, start: int, stop: int) -> Iterator[tuple[int, HostBatch]]:
         """Batches of steps ``start .. stop - 1``."""

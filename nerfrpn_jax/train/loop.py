@@ -40,7 +40,13 @@ import numpy as np
 
 from nerfrpn_jax.train import config_utils, input_pipeline, optim
 from nerfrpn_jax.train import step as step_lib
-from nerfrpn_jax.train.state import TrainableModel, TrainState, create_train_state, replicate, unreplicate_to_host
+from nerfrpn_jax.train.state import (
+    TrainableModel,
+    TrainState,
+    create_train_state,
+    replicate,
+    unreplicate_to_host,
+)
 
 log = logging.getLogger("nerfrpn_jax.train")
 
@@ -80,7 +86,7 @@ def total_steps(train_config, steps_per_epoch: int) -> int:
 
 
 def _scalar_metrics(metrics: dict) -> dict[str, float]:
-    out = {"loss": float(metrics["loss"]), "grad_norm": float(metrics["grad_norm"]), "lr": float(metrics["lr"])}
+    out = {k: float(metrics[k]) for k in ("loss", "grad_norm", "lr")}
     out.update({k: float(v) for k, v in metrics["parts"].items()})
     return out
 
@@ -136,11 +142,17 @@ def evaluate(
     per_device: int,
     eval_config,
 ) -> dict:
-    """Proposals for every scene of ``info`` (pmapped ``predict_fn``) -> `evaluate_proposals`."""
+    """Proposals for every scene of ``info`` (pmapped ``predict_fn``) -> `evaluate_proposals`.
+
+    In a multi-process run every process evaluates the whole split on its own devices (the
+    same scenes, the same replicated parameters), so all processes get the same metrics and
+    take the same best-checkpoint decision without exchanging proposals.
+    """
     from nerfrpn_jax.evaluation import evaluate_proposals
 
     pred_boxes, pred_scores, gt_boxes = [], [], []
-    for batch in input_pipeline.eval_batches(source, info, local_devices=local_devices, per_device=per_device):
+    batches = input_pipeline.eval_batches(source, info, local_devices=local_devices, per_device=per_device)
+    for batch in batches:
         out = jax.device_get(predict_fn(replicated_state, batch.arrays))
         arrays = batch.arrays
         for d in range(local_devices):
@@ -265,7 +277,8 @@ def train(
         raise TrainSetupError("an explicit device list is only supported in a single-process run")
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
-    checkpoints = RunCheckpoints(workdir, keep=config.train.keep_checkpoints, best_metric=config.eval.best_metric)
+    checkpoints = RunCheckpoints(workdir, keep=config.train.keep_checkpoints,
+                                 best_metric=config.eval.best_metric)
     try:
         if checkpoints.latest_step() is not None and not resume:
             raise TrainSetupError(
@@ -317,7 +330,8 @@ class _Run:
         path = self.workdir / "config.json"
         if resume and path.is_file():
             old = json.loads(path.read_text())
-            for line in config_utils.config_differences(old, json.loads(config_utils.config_to_json(self.config))):
+            new = json.loads(config_utils.config_to_json(self.config))
+            for line in config_utils.config_differences(old, new):
                 log.warning("config changed on resume: %s", line)
         if self.is_main:
             config_utils.write_config(self.config, path)
@@ -363,8 +377,8 @@ class _Run:
                 if window and (done % tc.log_every_steps == 0 or done == s.num_steps):
                     mean = {k: float(np.mean([w[k] for w in window])) for k in window[0]}
                     logger.scalars("train", mean | {"steps_per_sec": rate}, done)
-                    log.info("step %d: %s, %.3g steps/s", done, ", ".join(f"{k} {v:.4g}" for k, v in mean.items()),
-                             rate)
+                    log.info("step %d: %s, %.3g steps/s", done,
+                             ", ".join(f"{k} {v:.4g}" for k, v in mean.items()), rate)
                     window = []
                 evaluated = self._maybe_evaluate(done, logger)
                 if evaluated or done == s.num_steps or (
@@ -377,7 +391,8 @@ class _Run:
         log.info("finished at step %d%s", int(final.step),
                  f"; best {self.config.eval.best_metric} {self.best_value:.4f} at step {self.best_step}"
                  if self.best_value is not None else "")
-        return TrainResult(state=final, step=int(final.step), evaluations=self.evaluations, workdir=self.workdir)
+        return TrainResult(state=final, step=int(final.step), evaluations=self.evaluations,
+                           workdir=self.workdir)
 
     def _on_nonfinite(self, step: int, batch, metrics: dict, scalars: dict, logger: _Logger) -> None:
         limit = self.config.train.max_consecutive_nonfinite
@@ -393,15 +408,17 @@ class _Run:
         )
         logger.scalars("train", {"nonfinite_steps": self.consecutive_bad}, step + 1)
         if self.consecutive_bad >= limit:
-            raise _nonfinite_error(self.consecutive_bad, step, names, self.checkpoints.latest_step(), self.workdir)
+            raise _nonfinite_error(self.consecutive_bad, step, names, self.checkpoints.latest_step(),
+                                   self.workdir)
 
     def _maybe_evaluate(self, done: int, logger: _Logger) -> bool:
         s, ec = self.setup, self.config.eval
         every = int(ec.every_epochs) * s.batches.steps_per_epoch
-        if s.eval_info is None or not ((every > 0 and done % every == 0) or (done == s.num_steps and ec.at_end)):
+        due = (every > 0 and done % every == 0) or (done == s.num_steps and ec.at_end)
+        if s.eval_info is None or not due:
             return False
-        metrics = evaluate(self.p_predict, self.p_state, s.eval_info, s.source, local_devices=self.local_devices,
-                           per_device=ec.batch_per_device, eval_config=ec)
+        metrics = evaluate(self.p_predict, self.p_state, s.eval_info, s.source,
+                           local_devices=self.local_devices, per_device=ec.batch_per_device, eval_config=ec)
         self.evaluations.append((done, metrics))
         headline = _headline(metrics)
         logger.scalars("eval", headline, done)

@@ -120,7 +120,3 @@ def with_learning_rate(opt_state, learning_rate):
     hyper["learning_rate"] = jnp.asarray(learning_rate, hyper["learning_rate"].dtype)
     return opt_state._replace(hyperparams=hyper)
 
-
-def learning_rate_of(opt_state):
-    """The learning rate stored in an `make_optimizer` state."""
-    return opt_state.hyperparams["learning_rate"]

@@ -87,7 +87,8 @@ def paper_config(head: str, backbone: str, preset: str = "front3d") -> ml_collec
 
     backbone_kwargs = dict(width_mult=1.0, depth_mult=1.0)
     if backbone == "vgg19":
-        backbone_kwargs["stem"] = True  # stride-2 stem: strides 4/8/16/32 (the reference drops it below 160^3)
+        # stride-2 stem: strides 4/8/16/32 (the reference drops it below 160^3, we never do silently)
+        backbone_kwargs["stem"] = True
     if backbone == "swin_s":
         backbone_kwargs["drop_path_rate"] = 0.1
     c.model = ml_collections.ConfigDict(dict(

@@ -104,10 +104,5 @@ def unreplicate_to_host(tree):
     return jax.tree.map(first, tree)
 
 
-def to_host(tree):
-    """A pytree of (device) arrays as numpy arrays (scalars stay 0-d arrays)."""
-    return jax.tree.map(np.asarray, jax.device_get(tree))
-
-
 def count_parameters(params) -> int:
     return int(sum(np.prod(np.shape(x)) for x in jax.tree.leaves(params)))

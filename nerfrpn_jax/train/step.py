@@ -60,7 +60,8 @@ def augment_local_batch(key, batch: dict, kwargs: dict | None) -> dict:
         out = augment_scene(jax.random.fold_in(key, index), grid, boxes, box_mask, mask=mask, **kwargs)
         return out.grid, out.boxes, out.mask
 
-    grid, boxes, mask = jax.vmap(one)(batch["index"], batch["grid"], batch["boxes"], batch["box_mask"], batch["mask"])
+    grid, boxes, mask = jax.vmap(one)(batch["index"], batch["grid"], batch["boxes"], batch["box_mask"],
+                                      batch["mask"])
     return {**batch, "grid": grid, "boxes": boxes, "mask": mask}
 
 

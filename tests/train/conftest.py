@@ -58,16 +58,18 @@ def tiny_config(root: Path, config_file: str = "configs/synth_fcos_tiny.py", **e
 
 
 def subprocess_env(cache_dir: Path | None = None, devices: int | None = None) -> dict:
-    """Environment for jax subprocesses: CPU, quiet, optional forced device count and a shared
-    persistent compilation cache (the same programs compile once across subprocesses)."""
+    """Environment for jax subprocesses: CPU, quiet, fast compiles, optional forced device count
+    and a shared persistent compilation cache (the same programs compile once across
+    subprocesses)."""
     env = dict(os.environ)
     env["JAX_PLATFORMS"] = "cpu"
     env["PYTHONPATH"] = os.pathsep.join([str(HERE), str(REPO), env.get("PYTHONPATH", "")])
     env["TF_CPP_MIN_LOG_LEVEL"] = "2"
+    # LLVM at -O0: compiles several times faster (tiny models, a few steps); same semantics
+    flags = ["--xla_backend_optimization_level=0"]
     if devices:
-        env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
-    else:
-        env.pop("XLA_FLAGS", None)
+        flags.append(f"--xla_force_host_platform_device_count={devices}")
+    env["XLA_FLAGS"] = " ".join(flags)
     if cache_dir is not None:
         env["JAX_COMPILATION_CACHE_DIR"] = str(cache_dir)
         env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"

@@ -43,7 +43,8 @@ def test_paper_configs_hold_the_paper_hyperparameters(name):
     assert (c.model.fpn_channels, c.model.head_convs) == (256, 4)
     assert c.fcos.reg_loss == "iou" and c.fcos.reg_weight == 1.0 and c.fcos.center_radius == 1.5
     assert tuple(map(tuple, c.fcos.size_ranges)) == ((-1, 16), (16, 32), (32, 64), (64, math.inf))
-    assert (c.anchor.pos_iou, c.anchor.neg_iou, c.anchor.num_samples, c.anchor.positive_fraction) == (0.35, 0.2, 256, 0.5)
+    an = c.anchor
+    assert (an.pos_iou, an.neg_iou, an.num_samples, an.positive_fraction) == (0.35, 0.2, 256, 0.5)
     assert (c.anchor.reg_loss, c.anchor.reg_weight) == ("smooth_l1", 5.0)
     assert tuple(c.anchor.sizes) == (8, 16, 32, 64)
     assert c.data.preset == "front3d" and (c.data.max_res, c.data.density) == (160, "ngp_exp")

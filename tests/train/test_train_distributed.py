@@ -17,8 +17,10 @@ def test_flags_override_the_environment():
     env = {"JAX_COORDINATOR_ADDRESS": "10.0.0.1:1234", "JAX_NUM_PROCESSES": "4", "JAX_PROCESS_ID": "3",
            "JAX_LOCAL_DEVICE_IDS": "0,1"}
     s = resolve_settings(environ=env)
-    assert (s.coordinator_address, s.num_processes, s.process_id, s.local_device_ids) == ("10.0.0.1:1234", 4, 3, (0, 1))
-    s = resolve_settings(coordinator_address="h:1", num_processes=2, process_id=0, local_device_ids="2", environ=env)
+    got = (s.coordinator_address, s.num_processes, s.process_id, s.local_device_ids)
+    assert got == ("10.0.0.1:1234", 4, 3, (0, 1))
+    s = resolve_settings(coordinator_address="h:1", num_processes=2, process_id=0, local_device_ids="2",
+                         environ=env)
     assert (s.coordinator_address, s.num_processes, s.process_id, s.local_device_ids) == ("h:1", 2, 0, (2,))
     assert s.multi_process
 

@@ -35,7 +35,8 @@ def test_batch_geometry_must_divide_over_all_devices():
 
 
 def test_scan_split_fixes_one_shape_and_box_capacity(synth_root):
-    names = load_split(synth_root / "synth_split.npz")["train"] + load_split(synth_root / "synth_split.npz")["val"]
+    split = load_split(synth_root / "synth_split.npz")
+    names = split["train"] + split["val"]
     info = ip.scan_split(synth_root, names, square_xy=True)
     assert info.pad_shape[0] == info.pad_shape[1] and all(s % 32 == 0 for s in info.pad_shape)
     for shape in info.shapes:
@@ -80,8 +81,10 @@ def test_prefetching_iterator_yields_the_same_batches(synth_root):
     names = load_split(synth_root / "synth_split.npz")["train"]
     info = ip.scan_split(synth_root, names)
     source = ip.SceneSource(synth_root)
-    make = lambda prefetch: ip.TrainBatches(source, info, seed=0, global_batch=2, process_index=0,  # noqa: E731
-                                            process_count=1, local_devices=1, prefetch=prefetch)
+    def make(prefetch):
+        return ip.TrainBatches(source, info, seed=0, global_batch=2, process_index=0, process_count=1,
+                               local_devices=1, prefetch=prefetch)
+
     eager = list(make(0).iterate(2, 5))
     ahead = list(make(2).iterate(2, 5))
     assert [s for s, _ in ahead] == [2, 3, 4]

@@ -52,7 +52,8 @@ def test_run_writes_config_events_and_checkpoints(toy_run):
     assert "step 3" in (workdir / "train.log").read_text()
     scalars = read_scalars(workdir / "tensorboard")
     assert [s for s, _ in scalars["train/loss"]] == [1, 2, 3]
-    assert {"train/lr", "train/grad_norm", "train/mse", "train/steps_per_sec", "eval/recall_50", "eval/ap_25"} <= set(scalars)
+    tags = {"train/lr", "train/grad_norm", "train/mse", "train/steps_per_sec", "eval/recall_50", "eval/ap_25"}
+    assert tags <= set(scalars)
     assert [s for s, _ in scalars["eval/recall_50"]] == [1, 2, 3]  # 1 step per epoch, eval every epoch
     checkpoints = RunCheckpoints(workdir)
     try:
@@ -71,8 +72,7 @@ def test_best_checkpoint_tracks_recall_50(toy_run):
         assert checkpoints.best_step() == best_step == meta["best_step"] == int(state.step)
         assert meta["metrics"]["recall_50"] == pytest.approx(dict(recalls)[best_step])
         latest, _ = checkpoints.restore_latest(toy_run.state)
-        for a, b in zip(np.asarray(latest.params["out"]["kernel"]), np.asarray(toy_run.state.params["out"]["kernel"])):
-            np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(latest.params["out"]["kernel"], toy_run.state.params["out"]["kernel"])
     finally:
         checkpoints.close()
 

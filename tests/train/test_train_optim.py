@@ -79,7 +79,7 @@ def test_clipped_adamw_two_steps_match_numpy():
         m_hat, v_hat = m / (1 - 0.9 ** k), v / (1 - 0.999 ** k)
         p = p - lr * (m_hat / (np.sqrt(v_hat) + 1e-8) + 1e-3 * p)
         np.testing.assert_allclose(np.asarray(params), p, rtol=1e-5, atol=1e-7)
-        assert float(optim.learning_rate_of(state)) == pytest.approx(lr)
+        assert float(state.hyperparams["learning_rate"]) == pytest.approx(lr)
 
 
 def test_make_schedule_kinds():

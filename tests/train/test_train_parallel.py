@@ -29,8 +29,9 @@ def runs(synth_root, tmp_path_factory):
     out = tmp_path_factory.mktemp("parallel")
     worker = [sys.executable, str(HERE / "train_worker.py")]
     port = _free_port()
-    commands = [(worker + ["devices", "--root", str(synth_root), "--out", str(out / "devices")], subprocess_env(devices=2))]
-    commands += [(worker + ["process", "--root", str(synth_root), "--out", str(out / "processes"), "--process-id", str(i),
+    data = ["--root", str(synth_root)]
+    commands = [(worker + ["devices", *data, "--out", str(out / "devices")], subprocess_env(devices=2))]
+    commands += [(worker + ["process", *data, "--out", str(out / "processes"), "--process-id", str(i),
                             "--num-processes", "2", "--port", str(port)], subprocess_env()) for i in range(2)]
     procs = [subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
              for cmd, env in commands]
@@ -73,7 +74,5 @@ def test_two_processes_agree_and_equal_one_device(runs):
 
 def test_training_moved_the_parameters(runs):
     """Guards the comparisons above against a run that never updated anything."""
-    from train_worker import toy_config  # noqa: F401  (same config as the workers)
-
-    moved = [np.abs(v).max() for k, v in _variables(runs["devices_1"]).items() if k.startswith("params/bn/bias")]
+    moved = [np.abs(v).max() for k, v in runs["devices_1"].items() if k.startswith("params/bn/bias")]
     assert moved and min(moved) > 1e-3  # BN biases start at 0

@@ -13,10 +13,11 @@ from nerfrpn_jax.train import step as step_lib
 from nerfrpn_jax.train.state import create_train_state
 from train_toy import toy_trainable
 
-AUGMENT = ml_collections.ConfigDict(dict(enabled=True, p_flip=0.5, p_rot90=0.5, p_rotate=0.5, max_angle_deg=10.0,
-                                         scale_min=0.9, scale_max=1.1))
-OPTIM = ml_collections.ConfigDict(dict(lr=0.05, weight_decay=1e-3, b1=0.9, b2=0.999, eps=1e-8, schedule="constant",
-                                       warmup_fraction=0.3, div_factor=25.0, final_div_factor=1e4, grad_clip_norm=0.1))
+AUGMENT = ml_collections.ConfigDict(dict(enabled=True, p_flip=0.5, p_rot90=0.5, p_rotate=0.5,
+                                         max_angle_deg=10.0, scale_min=0.9, scale_max=1.1))
+OPTIM = ml_collections.ConfigDict(dict(lr=0.05, weight_decay=1e-3, b1=0.9, b2=0.999, eps=1e-8,
+                                       schedule="constant", warmup_fraction=0.3, div_factor=25.0,
+                                       final_div_factor=1e4, grad_clip_norm=0.1))
 
 
 @pytest.fixture(scope="module")

@@ -21,7 +21,8 @@ class ToyNet(nn.Module):
 
     @nn.compact
     def __call__(self, grid, train: bool):
-        x = nn.Conv(4, (3, 3, 3), use_bias=False, name="conv")(grid)  # BN follows: a bias would get a zero gradient
+        # no conv bias: BN follows, so its gradient would be zero (and Adam would amplify the noise)
+        x = nn.Conv(4, (3, 3, 3), use_bias=False, name="conv")(grid)
         x = nn.BatchNorm(use_running_average=not train, momentum=0.9, axis_name=self.axis_name, name="bn")(x)
         x = nn.relu(x)
         return nn.Dense(1, name="out")(jnp.mean(x, axis=(1, 2, 3)))[:, 0]
@@ -50,6 +51,7 @@ def toy_trainable() -> TrainableModel:
         centre = sizes / 2
         extent = sizes / 2 * jax.nn.sigmoid(out)[:, None]
         boxes = jnp.concatenate([centre, extent, jnp.zeros_like(out)[:, None]], axis=-1)[:, None, :]
-        return {"boxes": boxes, "scores": jax.nn.sigmoid(out)[:, None], "valid": jnp.ones(boxes.shape[:2], bool)}
+        scores = jax.nn.sigmoid(out)[:, None]
+        return {"boxes": boxes, "scores": scores, "valid": jnp.ones(boxes.shape[:2], bool)}
 
     return TrainableModel(init=init, loss=loss, predict=predict, description="toy conv-BN regressor")
