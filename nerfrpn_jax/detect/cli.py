@@ -181,12 +181,17 @@ def write_outputs(out_dir, item, proposals, *, top_k: int = 20, export_top_k: in
     if proposals.heatmap is not None:
         files["heatmap"] = str(visualize.plot_heatmap(out / "heatmap.png", proposals.heatmap, item.grid.shape,
                                                       proposals=proposals, title=title))
-    if len(proposals):
-        files["ply"] = str(visualize.export_boxes(out / "proposals.ply", proposals, top_k=export_top_k))
-    points = visualize.occupied_points(item.alpha, item.frame)
-    if len(proposals) or len(points):
-        files["glb"] = str(visualize.export_boxes(out / "proposals.glb", proposals, top_k=export_top_k,
-                                                  points_world=points))
+    try:
+        proposals.boxes_world()
+        points = visualize.occupied_points(item.alpha, item.frame)
+    except ValueError as e:  # x and y voxel sizes differ: no world form of yawed boxes
+        print(f"note: no .ply / .glb: {e}", file=sys.stderr)
+    else:
+        if len(proposals):
+            files["ply"] = str(visualize.export_boxes(out / "proposals.ply", proposals, top_k=export_top_k))
+        if len(proposals) or len(points):
+            files["glb"] = str(visualize.export_boxes(out / "proposals.glb", proposals, top_k=export_top_k,
+                                                      points_world=points))
     if save_grid:
         files["features"] = save_sampled_grid(out / "sampled_features.npz", item)
     return {"files": files, "metrics": metrics}
@@ -210,10 +215,13 @@ def summary(item, proposals, written: dict, show: int = 5) -> str:
         lines.append(f"checkpoint {info['checkpoint']} (step {info['step']}, trained max-res "
                      f"{info['trained_max_res']}); resampled x{info['resample_scale']:.3f} to "
                      f"{'x'.join(map(str, info['resampled_shape']))}")
-    world = proposals.boxes_world() if len(proposals) else []
+    try:
+        world = proposals.boxes_world()
+    except ValueError:
+        world = None
     for i in range(min(show, len(proposals))):
         v = ", ".join(f"{x:.2f}" for x in proposals.boxes[i])
-        w = ", ".join(f"{x:.3f}" for x in world[i])
+        w = "n/a" if world is None else ", ".join(f"{x:.3f}" for x in world[i])
         lines.append(f"  #{i} score {proposals.scores[i]:.4g}  voxels ({v})  metres ({w})")
     lines.append("timings: " + ", ".join(f"{k} {v:.3f} s" for k, v in proposals.timings.items()))
     if written["metrics"] is not None:

@@ -178,3 +178,22 @@ def test_detect_ngp_snapshot_with_the_threshold_method(tmp_path, capsys):
     sampled = np.load(out / "sampled_features.npz")
     assert sampled["rgbsigma"].shape == tuple(record["frame"]["resolution"]) + (4,)
     assert str(sampled["density_mode"]) == "alpha"
+
+
+def test_anisotropic_grid_has_voxel_boxes_only(dataset, tmp_path, capsys):
+    """x and y voxels of different size: yawed boxes have no world form, so the world
+    boxes are null / NaN and no 3D files are written; the voxel results are complete."""
+    root, _ = dataset
+    source = np.load(root / "features" / "room_0.npz")
+    stretched = tmp_path / "stretched.npz"
+    np.savez(stretched, rgbsigma=source["rgbsigma"], bbox_min=np.zeros(3), bbox_max=np.array([4.8, 8.0, 2.4]),
+             density_mode=np.array("alpha"))
+    out = tmp_path / "det"
+    assert main(["detect", "--features", str(stretched), "--out", str(out), "--method", "threshold", "--quiet"]) == 0
+    captured = capsys.readouterr()
+    assert "no .ply / .glb" in captured.err and "metres (n/a)" in captured.out
+    record = json.loads((out / "proposals.json").read_text())
+    assert record["num_proposals"] > 0 and record["proposals"][0]["world"] == [None] * 7
+    assert record["units"]["world"].startswith("not available")
+    assert np.isnan(np.load(out / "proposals.npz")["boxes_world"]).all()
+    assert not (out / "proposals.ply").exists() and (out / "topdown.png").exists()
