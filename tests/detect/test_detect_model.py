@@ -103,13 +103,12 @@ def test_model_boxes_map_back_from_the_trained_scale(method):
 
 def test_postprocessing_equals_detector_predict(method):
     """The separately compiled network + post-processing of `ModelMethod` give
-    `detector.predict`'s proposals (only `predict` compiles here: the stages are cached)."""
+    `detector.predict`'s proposals (the stages are usually cached by the previous test)."""
     from nerfrpn_jax.models.detector import predict
 
     grid, _ = scene_grid((32, 28, 16))
     frame = GridFrame((0.0, 0.0, 0.0), (3.2, 2.8, 1.6), (32, 28, 16))
     got = method.detect(GridInput("a", grid, frame, "alpha"))
-    assert got.timings["postprocess_compile"] == 0.0  # compiled by the previous test
     padded, mask = inference._pad(grid, 32)
     detector, variables = method.model.detector, method.model.variables
     batch = {"grid": padded, "mask": mask, "sizes": np.array([[32.0, 28.0, 16.0]], np.float32)}
@@ -143,7 +142,8 @@ def test_detect_cli_with_a_checkpoint(checkpoint, tmp_path, capsys):
 
 def test_demo_quick_runs_end_to_end_with_a_checkpoint(checkpoint, tmp_path, capsys):
     """`python -m nerfrpn_jax.demo --quick` with the tiny checkpoint: every stage runs and every
-    file is written (a 32-voxel room, the same padded shape as above, so nothing recompiles)."""
+    file is written (a 32-voxel room: the padded shape of the tests above, whose compiled
+    stages it reuses when it runs in the same process)."""
     from nerfrpn_jax import demo
 
     workdir, _ = checkpoint
