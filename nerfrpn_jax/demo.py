@@ -208,6 +208,7 @@ def run(args: argparse.Namespace) -> int:
     stages.begin("summary")
     table = _table(results, len(oracle.boxes))
     print(table)
+    stages.end()
     summary = {
         "what_ran": {
             "python": sys.version.split()[0], "platform": platform.platform(), "quick": bool(args.quick),
@@ -220,8 +221,9 @@ def run(args: argparse.Namespace) -> int:
         "total_seconds": round(time.perf_counter() - stages.start, 1),
     }
     write_json_atomic(out / "demo_summary.json", summary)
-    (out / "demo_summary.txt").write_text(table + "\n")
-    stages.end()
+    tmp = out / ".demo_summary.txt.tmp"
+    tmp.write_text(table + "\n")
+    tmp.replace(out / "demo_summary.txt")
     print(f"\nwrote {out}/demo_summary.json; pictures in {out}/*/topdown.png and heatmap.png, "
           f"3D boxes in {out}/*/proposals.glb; total {time.perf_counter() - stages.start:.0f} s")
     print(model_note)
