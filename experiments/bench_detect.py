@@ -163,8 +163,9 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="32-voxel room, tiny model only, 1 repeat")
     parser.add_argument("--repeats", type=int, default=None, help="timed runs per case (default 3; quick 1)")
-    parser.add_argument("--out", default=None, help="JSON path (default experiments/results/bench_detect.json; "
-                                                    "quick: bench_detect_quick.json)")
+    parser.add_argument("--out", default=None,
+                        help="JSON path (default experiments/results/bench_detect.json; "
+                             "quick: bench_detect_quick.json)")
     parser.add_argument("--case", default=None, help=argparse.SUPPRESS)  # one case, in a child process
     args = parser.parse_args(argv)
     repeats = args.repeats or (1 if args.quick else 3)
@@ -173,16 +174,18 @@ def main(argv=None) -> int:
         return 0
 
     here = os.path.dirname(os.path.abspath(__file__))
-    out = args.out or os.path.join(here, "results", "bench_detect_quick.json" if args.quick else "bench_detect.json")
+    name = "bench_detect_quick.json" if args.quick else "bench_detect.json"
+    out = args.out or os.path.join(here, "results", name)
     load = os.getloadavg()
     print(f"load average {load[0]:.1f} on {os.cpu_count()} CPUs (timings are only comparable within one run)")
     results = []
     for case in QUICK_CASES if args.quick else CASES:
         print(f"running {case} ...", flush=True)
-        proc = subprocess.run([sys.executable, os.path.abspath(__file__), "--case", case, "--repeats", str(repeats)],
-                              capture_output=True, text=True)
+        command = [sys.executable, os.path.abspath(__file__), "--case", case, "--repeats", str(repeats)]
+        proc = subprocess.run(command, capture_output=True, text=True)
         if proc.returncode != 0:
-            results.append({"case": case, "error": proc.stderr.strip().splitlines()[-1] if proc.stderr else "failed"})
+            error = proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else "failed"
+            results.append({"case": case, "error": error})
         else:
             results.append(json.loads(proc.stdout.strip().splitlines()[-1]))
         print(_table(results[-1:]).splitlines()[-1], flush=True)
@@ -191,11 +194,12 @@ def main(argv=None) -> int:
     print(table)
     record = {
         "benchmark": "bench_detect",
-        "machine": {"platform": platform.platform(), "processor": platform.processor(), "cpus": os.cpu_count(),
-                    "python": sys.version.split()[0], "load_average_at_start": load},
+        "machine": {"platform": platform.platform(), "processor": platform.processor(),
+                    "cpus": os.cpu_count(), "python": sys.version.split()[0], "load_average_at_start": load},
         "quick": bool(args.quick),
         "repeats": repeats,
-        "note": "medians after one compiling run; each case in its own process (peak RSS includes compilation)",
+        "note": "medians after one compiling run; each case in its own process "
+                "(peak RSS includes compilation)",
         "results": results,
         "table": table,
     }

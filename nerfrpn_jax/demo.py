@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import platform
 import sys
 import time
@@ -84,8 +83,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="demo_out", help="output folder (default demo_out)")
     parser.add_argument("--seed", type=int, default=0, help="room seed (default 0)")
     parser.add_argument("--quick", action="store_true", help="tiny sizes for tests (numbers mean nothing)")
-    parser.add_argument("--nerf-steps", type=int, default=None, help="NeRF training steps (default 700; quick 8)")
-    parser.add_argument("--max-res", type=int, default=None, help="grid voxels on the longest side (default 64)")
+    parser.add_argument("--nerf-steps", type=int, default=None,
+                        help="NeRF training steps (default 700; quick 8)")
+    parser.add_argument("--max-res", type=int, default=None,
+                        help="grid voxels on the longest side (default 64)")
     parser.add_argument("--checkpoint", default=None, help="detector workdir instead of the shipped model")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
@@ -134,7 +135,8 @@ def run(args: argparse.Namespace) -> int:
     # 1. the room
     stages.begin("synth: generate a furnished room (oracle grid, boxes, posed RGB-D renders)")
     data_dir = out / "data"
-    views = ViewConfig(general=config.views_general, per_object=config.views_per_object, size=config.image_size)
+    views = ViewConfig(general=config.views_general, per_object=config.views_per_object,
+                       size=config.image_size)
     meta = generate_dataset(data_dir, SynthConfig(num_scenes=1, seed=args.seed, max_res=config.max_res,
                                                   images=True, views=views), progress=progress)
     oracle = load_scene(data_dir, SCENE)
@@ -142,8 +144,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"      {stage['room_type']} room {stage['room_size']} m, {len(oracle.boxes)} objects "
           f"({', '.join(oracle.categories or [])}), grid {'x'.join(map(str, oracle.resolution))}, "
           f"{stage.get('n_views', 0)} views of {config.image_size} px")
-    stages.end(room_type=stage["room_type"], num_objects=len(oracle.boxes), resolution=list(oracle.resolution),
-               num_views=stage.get("n_views", 0))
+    stages.end(room_type=stage["room_type"], num_objects=len(oracle.boxes),
+               resolution=list(oracle.resolution), num_views=stage.get("n_views", 0))
 
     # 2. the NeRF
     stages.begin(f"nerf fit: JAX hash-grid NeRF, {config.nerf_steps} steps x {config.nerf_batch_rays} rays")
@@ -195,9 +197,10 @@ def run(args: argparse.Namespace) -> int:
             proposals = method.detect(item)
             folder = out / f"{method_name}_{grid_name}"
             written = write_outputs(folder, item, proposals)
+            compile_s = sum(v for k, v in proposals.timings.items() if k.endswith("_compile"))
             row = {"method": method_name, "grid": grid_name, "num_proposals": len(proposals),
-                   "seconds": round(sum(v for k, v in proposals.timings.items() if not k.endswith("_compile")), 3),
-                   "compile_seconds": round(sum(v for k, v in proposals.timings.items() if k.endswith("_compile")), 1),
+                   "seconds": round(sum(proposals.timings.values()) - compile_s, 3),
+                   "compile_seconds": round(compile_s, 1),
                    **_metrics_row(written["metrics"]), "folder": str(folder)}
             results.append(row)
             print(f"      {method_name:9s} on {grid_name:6s}: {len(proposals):4d} proposals, recall@0.25 "
@@ -217,7 +220,8 @@ def run(args: argparse.Namespace) -> int:
         },
         "stages": stages.records,
         "results": results,
-        "nerf": {k: nerf_metrics[k] for k in ("psnr_test", "eval_split", "steps", "train_seconds", "rays_per_second")},
+        "nerf": {k: nerf_metrics[k]
+                 for k in ("psnr_test", "eval_split", "steps", "train_seconds", "rays_per_second")},
         "total_seconds": round(time.perf_counter() - stages.start, 1),
     }
     write_json_atomic(out / "demo_summary.json", summary)

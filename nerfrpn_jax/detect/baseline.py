@@ -262,7 +262,8 @@ def threshold_detect(alpha, config: ThresholdConfig = ThresholdConfig()) -> Thre
     """
     alpha = np.asarray(alpha)
     if alpha.ndim != 3 or 0 in alpha.shape:
-        raise ValueError(f"threshold_detect: alpha must be a non-empty (W, L, H) grid, found shape {alpha.shape}")
+        raise ValueError(
+            f"threshold_detect: alpha must be a non-empty (W, L, H) grid, found shape {alpha.shape}")
     if not np.issubdtype(alpha.dtype, np.number) or not np.isfinite(alpha).all():
         raise ValueError("threshold_detect: alpha must be finite real numbers")
     alpha = alpha.astype(np.float32, copy=False)
@@ -271,7 +272,8 @@ def threshold_detect(alpha, config: ThresholdConfig = ThresholdConfig()) -> Thre
     if config.remove_structure:
         structure, floor_top = structure_mask(occupied, config)
     components = _components(occupied & ~structure, config)
-    boxes = np.asarray([component_box(c, config.pad_voxels) for c in components], np.float64).reshape(-1, BOX_DIM)
+    boxes = np.asarray([component_box(c, config.pad_voxels) for c in components], np.float64)
+    boxes = boxes.reshape(-1, BOX_DIM)
     if config.extend_to_floor and floor_top is not None:
         top = boxes[:, 2] + 0.5 * boxes[:, 5]
         bottom = np.minimum(boxes[:, 2] - 0.5 * boxes[:, 5], floor_top)

@@ -23,14 +23,16 @@ def _method_args(p: argparse.ArgumentParser) -> None:
                    help="'model': the learned detector (default); 'threshold': the classical baseline "
                         "(alpha threshold + connected components, no training)")
     g.add_argument("--checkpoint", default=None, metavar="CKPT",
-                   help="training workdir (config.json + checkpoints/) or one checkpoints/{best,latest}/<step> "
-                        "folder; default: the shipped model")
+                   help="training workdir (config.json + checkpoints/) or one "
+                        "checkpoints/{best,latest}/<step> folder; default: the shipped model")
     g.add_argument("--input-scale", type=float, default=None, metavar="S",
                    help="resample the grid by S before the model (default: to the checkpoint's training "
                         "max-res when the longest side differs by > 5%%; 1 disables)")
     t = p.add_argument_group("threshold baseline")
-    t.add_argument("--alpha-threshold", type=float, default=None, help="occupied when alpha > this (default 0.3)")
-    t.add_argument("--opening-radius", type=int, default=None, help="binary opening ball radius, voxels (default 0)")
+    t.add_argument("--alpha-threshold", type=float, default=None,
+                   help="occupied when alpha > this (default 0.3)")
+    t.add_argument("--opening-radius", type=int, default=None,
+                   help="binary opening ball radius, voxels (default 0)")
     t.add_argument("--min-voxels", type=int, default=None, help="drop smaller components (default 20)")
     t.add_argument("--keep-structure", action="store_true", help="do not remove floor, ceiling and walls")
 
@@ -48,9 +50,11 @@ def register(subparsers) -> None:
     )
     ev.add_argument("--data-root", required=True, help="dataset directory (features/, obb/, ...)")
     ev.add_argument("--split-file", required=True, help="split .npz (train_scenes, val_scenes, test_scenes)")
-    ev.add_argument("--split", default="test", choices=("train", "val", "test"), help="which split (default test)")
+    ev.add_argument("--split", default="test", choices=("train", "val", "test"),
+                    help="which split (default test)")
     ev.add_argument("--density", default=None,
-                    help="density convention: alpha, ngp_exp (3D-FRONT), relu (ScanNet), sigma; default as recorded")
+                    help="density convention: alpha, ngp_exp (3D-FRONT), relu (ScanNet), sigma; "
+                         "default as recorded")
     ev.add_argument("--json", required=True, metavar="OUT.json", help="write the metrics here")
     ev.add_argument("--max-scenes", type=int, default=None, help="only the first N scenes of the split")
     _method_args(ev)
@@ -70,7 +74,8 @@ def register(subparsers) -> None:
     src.add_argument("--nerf-run", metavar="RUN_DIR", help="a run folder of `nerfrpn nerf fit`")
     src.add_argument("--ngp", metavar="SNAPSHOT", help="an instant-ngp snapshot (.msgpack or .ingp)")
     det.add_argument("--out", required=True, metavar="OUT_DIR", help="output folder")
-    det.add_argument("--density", default=None, help="density convention of --features (default: as recorded)")
+    det.add_argument("--density", default=None,
+                     help="density convention of --features (default: as recorded)")
     det.add_argument("--max-res", type=int, default=160,
                      help="sampling grid of --nerf-run / --ngp: voxels on the longest side (default 160)")
     det.add_argument("--bbox-from", default=None, metavar="FEATURES.npz",

@@ -93,7 +93,8 @@ def evaluate_split(
         })
         bar.set_postfix(proposals=len(proposals), s=f"{per_scene[-1]['seconds']:.2f}")
 
-    metrics = evaluate_proposals(pred_boxes, pred_scores, gt_boxes, top_ks=top_ks, iou_thresholds=iou_thresholds)
+    metrics = evaluate_proposals(pred_boxes, pred_scores, gt_boxes, top_ks=top_ks,
+                                 iou_thresholds=iou_thresholds)
     for t in metrics["iou_thresholds"]:
         tag = threshold_tag(t)
         for row, value in zip(per_scene, metrics[f"per_scene_recall_{tag}"]):
@@ -112,7 +113,8 @@ def evaluate_split(
             "mean_s_per_scene": float(seconds.mean()),
             "median_s_per_scene": float(np.median(seconds)),
             "compile_s_total": float(compile_s),
-            "per_stage_mean_s": {s: float(np.mean([row["timings_s"].get(s, 0.0) for row in per_scene])) for s in stages},
+            "per_stage_mean_s": {
+                s: float(np.mean([row["timings_s"].get(s, 0.0) for row in per_scene])) for s in stages},
             "note": "seconds per scene exclude loading and compilation (compiled once per grid shape)",
         },
     )
@@ -130,7 +132,9 @@ def format_per_scene(metrics: dict) -> str:
         rows.append([row["name"], "x".join(map(str, row["resolution"])), str(row["num_gt"]),
                      str(row["num_proposals"]), *recalls, f"{row['seconds']:.3f}"])
     widths = [max(len(r[c]) for r in [header, *rows]) for c in range(len(header))]
-    fmt = lambda r: "  ".join([r[0].ljust(widths[0]), *(v.rjust(w) for v, w in zip(r[1:], widths[1:]))])  # noqa: E731
+    def fmt(r):
+        return "  ".join([r[0].ljust(widths[0]), *(v.rjust(w) for v, w in zip(r[1:], widths[1:]))])
+
     timing = metrics["timing"]
     stages = ", ".join(f"{k} {v:.3f}" for k, v in timing["per_stage_mean_s"].items())
     footer = (f"mean {timing['mean_s_per_scene']:.3f} s / scene (median {timing['median_s_per_scene']:.3f}; "

@@ -105,8 +105,10 @@ class LoadedModel:
 
 
 def _step_dirs(directory: Path) -> list[Path]:
-    return sorted((p for p in directory.iterdir() if p.is_dir() and p.name.isdigit()), key=lambda p: int(p.name)) \
-        if directory.is_dir() else []
+    if not directory.is_dir():
+        return []
+    steps = [p for p in directory.iterdir() if p.is_dir() and p.name.isdigit()]
+    return sorted(steps, key=lambda p: int(p.name))
 
 
 def find_checkpoint(path) -> tuple[Path, Path, str]:
@@ -135,7 +137,8 @@ def find_checkpoint(path) -> tuple[Path, Path, str]:
                 "checkpoints/latest/<step>/ (from `nerfrpn train`), or such a step folder"
             )
     if not (workdir / CONFIG_FILE).is_file():
-        raise CheckpointError(f"{workdir}: {CONFIG_FILE} not found next to checkpoints/ (needed to build the model)")
+        raise CheckpointError(
+            f"{workdir}: {CONFIG_FILE} not found next to checkpoints/ (needed to build the model)")
     return workdir, step_dir, kind
 
 
@@ -165,7 +168,8 @@ def trained_max_res(config) -> int:
     try:
         value = int(config.data.max_res)
     except (AttributeError, KeyError, TypeError, ValueError) as e:
-        raise CheckpointError(f"the training config records no data.max_res (training voxel scale): {e}") from e
+        raise CheckpointError(
+            f"the training config records no data.max_res (training voxel scale): {e}") from e
     if value < 1:
         raise CheckpointError(f"the training config's data.max_res must be >= 1, found {value}")
     return value
@@ -193,7 +197,8 @@ def _check_tree(restored, expected, where: str) -> None:
     for (path, a), b in zip(jax.tree_util.tree_flatten_with_path(restored)[0], jax.tree.leaves(expected)):
         if tuple(np.shape(a)) != tuple(b.shape):
             raise CheckpointError(
-                f"{where}: parameter {jax.tree_util.keystr(path)} has shape {np.shape(a)}, the model expects {b.shape}"
+                f"{where}: parameter {jax.tree_util.keystr(path)} has shape {np.shape(a)}, "
+                f"the model expects {b.shape}"
             )
 
 
@@ -348,8 +353,8 @@ class ModelMethod:
         self.tolerance = tolerance
         detector = model.detector
         self._forward = lambda variables, grid: detector.apply(variables, grid, False)
-        self._post = lambda outputs, mask, sizes: (
-            proposals_from_outputs(detector, outputs, mask, sizes), level0_objectness(detector, outputs, mask))
+        self._post = lambda outputs, mask, sizes: (proposals_from_outputs(detector, outputs, mask, sizes),
+                                                   level0_objectness(detector, outputs, mask))
 
     @property
     def score_kind(self) -> str:
@@ -358,7 +363,8 @@ class ModelMethod:
         return "sqrt(sigmoid(cls) * sigmoid(centerness))"
 
     def plan(self, shape) -> Resampling:
-        return plan_resampling(shape, self.model.trained_max_res, tolerance=self.tolerance, scale=self.input_scale)
+        return plan_resampling(shape, self.model.trained_max_res, tolerance=self.tolerance,
+                               scale=self.input_scale)
 
     def describe(self) -> dict:
         return {"method": self.name, **self.model.describe(),
@@ -386,8 +392,10 @@ class ModelMethod:
 
         timings = {}
         key = ("sample", plan, field.frame, field.field_config, field.delta, field.directions.tobytes())
-        (grid, resampled), timings["sampling"], timings["sampling_compile"] = _run_stage(key, sample, field.params)
-        item = GridInput(field.name, np.asarray(grid, np.float32), field.frame, "alpha", field.gt_boxes, field.source)
+        (grid, resampled), timings["sampling"], timings["sampling_compile"] = _run_stage(
+            key, sample, field.params)
+        item = GridInput(field.name, np.asarray(grid, np.float32), field.frame, "alpha", field.gt_boxes,
+                         field.source)
         return item, self._detect_resampled(resampled, plan, field.frame, timings)
 
     def _detect_resampled(self, grid, plan: Resampling, frame, timings: dict) -> Proposals:
@@ -403,7 +411,9 @@ class ModelMethod:
         scores = np.asarray(props["scores"][0])[valid]
         order = np.argsort(-scores, kind="stable")
         stride = self.model.detector.strides[0]
-        heatmap = Heatmap(np.asarray(heat[0]), stride / plan.scale, f"level-0 objectness sigmoid(cls), stride {stride}")
+        heatmap = Heatmap(np.asarray(heat[0]), stride / plan.scale,
+                          f"level-0 objectness (sigmoid of the logit), stride {stride}")
         info = {**self.describe(), "resample_scale": plan.scale, "resampled_shape": list(plan.output_shape),
                 "padded_shape": list(padded.shape[1:4])}
-        return Proposals(boxes[order], scores[order], frame, self.name, self.score_kind, heatmap, timings, info)
+        return Proposals(boxes[order], scores[order], frame, self.name, self.score_kind, heatmap, timings,
+                         info)

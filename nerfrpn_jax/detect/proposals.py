@@ -150,11 +150,13 @@ def frame_dict(frame: GridFrame) -> dict:
         "bbox_max_m": list(frame.bbox_max),
         "resolution": list(frame.resolution),
         "voxel_size_m": frame.voxel_size.tolist(),
-        "voxel_convention": "voxel = (world - bbox_min) / (bbox_max - bbox_min) * resolution; voxel i covers [i, i+1)",
+        "voxel_convention": "voxel = (world - bbox_min) / (bbox_max - bbox_min) * resolution; "
+                            "voxel i covers [i, i+1)",
     }
 
 
-def save_proposals(out_dir, proposals: Proposals, *, name: str = "", extra: dict | None = None) -> dict[str, Path]:
+def save_proposals(out_dir, proposals: Proposals, *, name: str = "",
+                   extra: dict | None = None) -> dict[str, Path]:
     """Writes ``proposals.json`` and ``proposals.npz`` under ``out_dir`` (module doc).
 
     Returns:

@@ -130,7 +130,8 @@ def resample_grid(grid, plan: Resampling):
     """
     grid = jnp.asarray(grid, jnp.float32)
     if grid.ndim != 4 or tuple(grid.shape[:3]) != plan.input_shape:
-        raise ValueError(f"resample_grid: grid shape {grid.shape} does not match the plan's {plan.input_shape} + (C,)")
+        raise ValueError(
+            f"resample_grid: grid shape {grid.shape} does not match the plan's {plan.input_shape} + (C,)")
     if plan.identity:
         return grid
     return _resample(grid, plan)

@@ -122,8 +122,8 @@ def load_features(path, density: str | None = None) -> GridInput:
     mode = layout._resolve_density_mode(arrays.get("density_mode"), density, path)
     grid = layout._grid_from_rgbsigma(arrays["rgbsigma"], arrays.get("resolution"), path)
     try:
-        frame = GridFrame(np.asarray(arrays["bbox_min"], np.float64), np.asarray(arrays["bbox_max"], np.float64),
-                          grid.shape[:3])
+        lo, hi = np.asarray(arrays["bbox_min"], np.float64), np.asarray(arrays["bbox_max"], np.float64)
+        frame = GridFrame(lo, hi, grid.shape[:3])
     except ValueError as e:
         raise layout.DatasetError(f"{path}: bbox_min/bbox_max: {e}") from e
     layout._check_finite(grid, f"{path}: key rgbsigma")

@@ -24,7 +24,8 @@ def scene(seed):
     boxes = []
     for cx, cy in ((12.0, 12.0), (34.0, 14.0), (22.0, 29.0)):
         w, l, h = rng.uniform(5, 9), rng.uniform(3, 5), rng.uniform(4, 10)
-        boxes.append([cx + rng.uniform(-2, 2), cy + rng.uniform(-2, 2), 2 + h / 2, w, l, h, rng.uniform(-1.5, 1.5)])
+        x, y = cx + rng.uniform(-2, 2), cy + rng.uniform(-2, 2)
+        boxes.append([x, y, 2 + h / 2, w, l, h, rng.uniform(-1.5, 1.5)])
     boxes = np.array(boxes, np.float32)
     return np.maximum(room(SHAPE), rasterise(boxes, SHAPE)), boxes
 
@@ -55,8 +56,10 @@ def test_eval_threshold_matches_evaluate_proposals(dataset, tmp_path, capsys):
 
     scenes = [load_scene(root, f"room_{i}") for i in range(3)]
     results = [threshold_detect(s.alpha) for s in scenes]
-    direct = evaluate_proposals([r.boxes for r in results], [r.scores for r in results], [s.boxes for s in scenes])
-    for key in ("recall_25", "recall_50", "ap_25", "ap_50", "ar", "recall_50_top300", "num_gt", "num_proposals"):
+    direct = evaluate_proposals([r.boxes for r in results], [r.scores for r in results],
+                                [s.boxes for s in scenes])
+    for key in ("recall_25", "recall_50", "ap_25", "ap_50", "ar", "recall_50_top300", "num_gt",
+                "num_proposals"):
         assert metrics[key] == pytest.approx(direct[key]), key
     assert metrics["recall_50"] > 0.5  # the baseline finds most solids
 
@@ -118,7 +121,8 @@ def test_bad_inputs_give_clear_errors(dataset, tmp_path, capsys):
     rc, err = run_error(["detect", "--features", str(tmp_path / "nope.npz"), "--out", str(tmp_path / "o"),
                          "--method", "threshold"], capsys)
     assert rc == 1 and "nope.npz: features file not found" in err
-    rc, err = run_error(["detect", "--features", str(root / "features" / "room_0.npz"), "--density", "ngp_exp",
+    room0 = str(root / "features" / "room_0.npz")
+    rc, err = run_error(["detect", "--features", room0, "--density", "ngp_exp",
                          "--out", str(tmp_path / "o"), "--method", "threshold"], capsys)
     assert rc == 1 and "'ngp_exp' was requested but the file records 'alpha'" in err
     rc, err = run_error(["detect", "--features", str(root / "features" / "room_0.npz"), "--density", "bogus",
@@ -126,8 +130,8 @@ def test_bad_inputs_give_clear_errors(dataset, tmp_path, capsys):
     assert rc == 1 and "unknown density mode 'bogus'" in err
     lonely = tmp_path / "raw.npz"
     np.savez(lonely, rgbsigma=np.zeros((8, 8, 8, 4), np.float32), bbox_min=np.zeros(3), bbox_max=np.ones(3))
-    rc, err = run_error(["detect", "--features", str(lonely), "--out", str(tmp_path / "o"), "--method", "threshold"],
-                        capsys)
+    rc, err = run_error(["detect", "--features", str(lonely), "--out", str(tmp_path / "o"),
+                         "--method", "threshold"], capsys)
     assert rc == 1 and "density convention is required" in err
     rc, err = run_error(["eval", "--data-root", str(root), "--split-file", str(tmp_path / "none.npz"),
                          "--json", str(tmp_path / "m.json"), "--method", "threshold"], capsys)
@@ -141,7 +145,7 @@ def test_bad_inputs_give_clear_errors(dataset, tmp_path, capsys):
     rc, err = run_error(["detect", "--nerf-run", str(tmp_path / "no_run"), "--out", str(tmp_path / "o"),
                          "--method", "threshold"], capsys)
     assert rc == 1 and "NeRF run folder not found" in err
-    rc, err = run_error(["detect", "--features", str(root / "features" / "room_0.npz"), "--out", str(tmp_path / "o"),
+    rc, err = run_error(["detect", "--features", room0, "--out", str(tmp_path / "o"),
                          "--checkpoint", str(tmp_path)], capsys)
     assert rc == 1 and "no checkpoint" in err
 
@@ -170,8 +174,8 @@ def test_detect_ngp_snapshot_with_the_threshold_method(tmp_path, capsys):
     snapshot = tmp_path / "scene.ingp"
     ngp_snapshot.export_snapshot(str(snapshot), params, config, density_grid=False)
     out = tmp_path / "det"
-    rc = main(["detect", "--ngp", str(snapshot), "--max-res", "16", "--out", str(out), "--method", "threshold",
-               "--quiet"])
+    rc = main(["detect", "--ngp", str(snapshot), "--max-res", "16", "--out", str(out),
+               "--method", "threshold", "--quiet"])
     assert rc == 0, capsys.readouterr().err
     record = json.loads((out / "proposals.json").read_text())
     assert max(record["frame"]["resolution"]) == 16 and record["source"].startswith("instant-ngp snapshot")
@@ -189,7 +193,8 @@ def test_anisotropic_grid_has_voxel_boxes_only(dataset, tmp_path, capsys):
     np.savez(stretched, rgbsigma=source["rgbsigma"], bbox_min=np.zeros(3), bbox_max=np.array([4.8, 8.0, 2.4]),
              density_mode=np.array("alpha"))
     out = tmp_path / "det"
-    assert main(["detect", "--features", str(stretched), "--out", str(out), "--method", "threshold", "--quiet"]) == 0
+    assert main(["detect", "--features", str(stretched), "--out", str(out), "--method", "threshold",
+                 "--quiet"]) == 0
     captured = capsys.readouterr()
     assert "no .ply / .glb" in captured.err and "metres (n/a)" in captured.out
     record = json.loads((out / "proposals.json").read_text())

@@ -115,7 +115,8 @@ def test_postprocessing_equals_detector_predict(method):
     expected = jax.jit(lambda v, b: predict(detector, v, b))(variables, batch)
     valid = np.asarray(expected["valid"][0])
     order = np.argsort(-np.asarray(expected["scores"][0])[valid], kind="stable")
-    np.testing.assert_allclose(got.boxes, np.asarray(expected["boxes"][0])[valid][order], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(got.boxes, np.asarray(expected["boxes"][0])[valid][order],
+                               rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(got.scores, np.asarray(expected["scores"][0])[valid][order], rtol=1e-6)
 
 
@@ -135,7 +136,8 @@ def test_detect_cli_with_a_checkpoint(checkpoint, tmp_path, capsys):
     assert record["info"]["resample_scale"] == 1.0
     arrays = np.load(out / "proposals.npz")
     frame = GridFrame(tuple(arrays["bbox_min"]), tuple(arrays["bbox_max"]), tuple(arrays["resolution"]))
-    np.testing.assert_allclose(arrays["boxes_world"], frame.voxel_to_world_boxes(arrays["boxes_voxel"]), atol=1e-5)
+    np.testing.assert_allclose(arrays["boxes_world"], frame.voxel_to_world_boxes(arrays["boxes_voxel"]),
+                               atol=1e-5)
     for name in ("topdown.png", "heatmap.png", "proposals.ply", "proposals.glb"):
         assert (out / name).stat().st_size > 0
 

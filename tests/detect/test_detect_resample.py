@@ -68,14 +68,16 @@ def test_upsampling_keeps_values():
 
 def test_box_maps_are_inverse_and_keep_theta():
     plan = plan_resampling((160, 120, 80), 64)
-    boxes = np.array([[80.0, 60.0, 20.0, 30.0, 10.0, 16.0, 0.7], [10.0, 5.0, 3.0, 2.0, 1.0, 1.0, -1.2]], np.float32)
+    boxes = np.array([[80.0, 60.0, 20.0, 30.0, 10.0, 16.0, 0.7],
+                      [10.0, 5.0, 3.0, 2.0, 1.0, 1.0, -1.2]], np.float32)
     out = plan.boxes_to_output(boxes)
     np.testing.assert_allclose(out[:, :6], boxes[:, :6] * 0.4, rtol=1e-6)
     np.testing.assert_array_equal(out[:, 6], boxes[:, 6])
     np.testing.assert_allclose(plan.boxes_to_input(out), boxes, rtol=1e-6)
     frame = GridFrame((-2.0, -1.5, 0.0), (2.0, 1.5, 2.0), (160, 120, 80))
     out_frame = plan.output_frame(frame)
-    np.testing.assert_allclose(out_frame.voxel_to_world_boxes(out), frame.voxel_to_world_boxes(boxes), atol=1e-5)
+    np.testing.assert_allclose(out_frame.voxel_to_world_boxes(out), frame.voxel_to_world_boxes(boxes),
+                               atol=1e-5)
 
 
 def test_one_scene_at_two_resolutions_gives_the_same_world_boxes():
