@@ -10,9 +10,10 @@ Lowerings (all compute the same cross-correlation, all differentiable):
 * ``"conv2d"``: ``kd`` 2D convolutions. For depth offset ``i`` the (strided) slice
   ``x[:, i::s_d]`` is folded into the batch, convolved over (h, w) with ``kernel[i]``, and
   the ``kd`` results are summed. Works for every stride and padding.
-* ``"im2col"``: the (h, w) patches of the grid are gathered into the channel axis
-  (``kh * kw * C_in`` wide), then ``kd`` matrix products with ``kernel[i]`` reshaped to
-  ``(kh * kw * C_in, C_out)`` are summed. f32 operands.
+* ``"im2col"``: the ``kw`` taps along the last spatial axis are gathered into the channel
+  axis (``kw * C_in`` wide), then ``kd * kh`` matrix products with ``kernel[i, j]`` reshaped
+  to ``(kw * C_in, C_out)`` over the shifted rows are summed. f32 operands. (Gathering all
+  9 or 27 taps costs more than it saves: XLA's CPU concatenation is slow.)
 * ``"im2col_bf16"``: the same with bfloat16 operands and float32 accumulation
   (``preferred_element_type=float32``). XLA's CPU bf16 *dot* runs on the AMX units
   (~860 GFLOP/s measured against ~237 for f32), its bf16 *convolution* does not. The
@@ -20,6 +21,11 @@ Lowerings (all compute the same cross-correlation, all differentiable):
   (relative error ~1e-2 against f32, measured in experiments/bench_models.py).
   Mixed precision is never chosen unless asked for: ``lowering="im2col_bf16"``, or
   ``"auto"`` together with ``mixed_precision=True``.
+* ``"tapsum"``: for few output channels. One matrix product of the padded input with all
+  ``kd * kh * kw`` kernel taps side by side (``C_in -> taps * C_out``), then the taps'
+  outputs, each shifted by its offset, are summed. The product has a GEMM-friendly shape
+  where the others have ``N = C_out`` (1 or 8 for the FCOS output convs: 2-3 GFLOP/s);
+  its intermediate is ``taps * C_out`` channels per padded voxel. f32; its own backward.
 * ``"auto"``: `choose_lowering` picks per call from the shape, see its docstring.
 
 Padding is ``"SAME"`` / ``"VALID"`` (as in lax), an int ``p`` (``p`` on both sides of every
@@ -36,7 +42,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-LOWERINGS = ("auto", "lax", "conv2d", "im2col", "im2col_bf16")
+LOWERINGS = ("auto", "lax", "conv2d", "im2col", "im2col_bf16", "tapsum")
 
 PaddingLike = Union[str, int, Sequence[Sequence[int]]]
 
@@ -77,6 +83,7 @@ def resolve_padding(
 
 def choose_lowering(
     in_channels: int,
+    out_channels: int,
     kernel_size: Sequence[int],
     strides: Sequence[int],
     *,
@@ -85,21 +92,27 @@ def choose_lowering(
 ) -> str:
     """The lowering ``"auto"`` uses for one convolution.
 
-    Rule (from the forward + backward timings in experiments/bench_models.py and
-    /work/shared/perf-notes.md, 2-core Xeon with AMX, jax 0.10.2):
+    Rule, from the forward and forward + backward timings of experiments/bench_models.py
+    (2-core Xeon with AMX, jax 0.10.2; results/bench_models.json) and perf-notes:
 
-    * off the CPU: ``"lax"`` (cuDNN & co. are better than any rewrite);
-    * ``mixed_precision`` and ``C_in >= 32``: ``"im2col_bf16"`` (AMX dots);
-    * f32, stride 1 and ``C_in < 256``: ``"conv2d"`` (XLA's CPU 2D convolution is much
-      faster than its 3D one at small channel counts);
+    * off the CPU: ``"lax"`` (cuDNN & co. beat any rewrite);
+    * ``C_out <= 16`` with a kernel bigger than 1^3: ``"tapsum"`` (the others run at a few
+      GFLOP/s there);
+    * a 1^3 kernel: a plain dot, ``"im2col"`` (bf16: ``"im2col_bf16"``);
+    * ``mixed_precision`` and ``C_in >= 64``: ``"im2col_bf16"`` (AMX dots, 2-3x lax);
+    * ``C_in < 64``, or stride 1 and ``C_in < 256``: ``"conv2d"`` (XLA's CPU 2D conv is 2-5x
+      its 3D one at few channels, the 7^3 stride-2 stem included);
     * otherwise ``"lax"``.
     """
     backend = backend or jax.default_backend()
     if backend != "cpu":
         return "lax"
-    if mixed_precision and in_channels >= 32:
-        return "im2col_bf16"
-    if tuple(strides) == (1, 1, 1) and in_channels < 256:
+    one = tuple(kernel_size) == (1, 1, 1)
+    if out_channels <= 16 and not one:
+        return "tapsum"
+    if one or (mixed_precision and in_channels >= 64):
+        return "im2col_bf16" if mixed_precision else "im2col"
+    if in_channels < 64 or (tuple(strides) == (1, 1, 1) and in_channels < 256):
         return "conv2d"
     return "lax"
 
@@ -122,43 +135,120 @@ def _valid_conv2d(xp, kernel, strides):
     return y.reshape(b, d_out, *y.shape[1:])
 
 
-def _patches_hw(xp, kh, kw, strides_hw, out_hw):
-    """(h, w) patches of ``xp (B, D, H, W, C)``: ``(B, D, h_out, w_out, kh * kw * C)``, (j, l, c) order."""
-    b, d, _, _, c = xp.shape
-    (sh, sw), (h_out, w_out) = strides_hw, out_hw
-    cols = [
-        lax.slice(xp, (0, 0, j, l, 0), (b, d, j + sh * (h_out - 1) + 1, l + sw * (w_out - 1) + 1, c),
-                  (1, 1, sh, sw, 1))
-        for j in range(kh) for l in range(kw)
-    ]
+def _tap_windows(kernel_size, strides, out):
+    """Per tap ``(i, j, l)``: the first and one-past-last padded-input index on each axis."""
+    for i in range(kernel_size[0]):
+        for j in range(kernel_size[1]):
+            for l in range(kernel_size[2]):
+                yield (i, j, l), tuple(t + s * (o - 1) + 1 for t, s, o in zip((i, j, l), strides, out))
+
+
+def _tapsum_matrix(kernel):
+    """``(kd, kh, kw, C_in, C_out)`` -> ``(C_in, taps * C_out)``, taps row-major."""
+    return jnp.moveaxis(kernel, 3, 0).reshape(kernel.shape[3], -1)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
+def _conv_tapsum(x, kernel, strides, pads):
+    """All taps in one dot (``C_in -> taps * C_out``), then the shifted tap outputs summed.
+
+    The backward pass scatters the cotangent back into the per-tap layout (``taps * C_out``
+    channels, small when ``C_out`` is) and uses two dots again; autodiff of the slices would
+    materialise one padded full-size copy per tap instead.
+    """
+    return _conv_tapsum_fwd(x, kernel, strides, pads)[0]
+
+
+def _conv_tapsum_fwd(x, kernel, strides, pads):
+    kd, kh, kw, c_in, c_out = kernel.shape
+    xp = jnp.pad(x, ((0, 0), *pads, (0, 0)))
+    b, d, h, w, _ = xp.shape
+    out = [_out_size(n, k, s) for n, k, s in zip((d, h, w), kernel.shape[:3], strides)]
+    z = lax.dot_general(xp, _tapsum_matrix(kernel), (((4,), (0,)), ((), ())))
+    z = z.reshape(b, d, h, w, kd * kh * kw, c_out)
+    y = None
+    for t, (start, limit) in enumerate(_tap_windows(kernel.shape[:3], strides, out)):
+        part = lax.slice(z, (0, *start, t, 0), (b, *limit, t + 1, c_out), (1, *strides, 1, 1))
+        y = part[..., 0, :] if y is None else y + part[..., 0, :]
+    return y, (x, kernel)
+
+
+def _conv_tapsum_bwd(strides, pads, res, g):
+    x, kernel = res
+    xp = jnp.pad(x, ((0, 0), *pads, (0, 0)))
+    padded = xp.shape[1:4]
+    zero = jnp.zeros((), g.dtype)
+    # dz[tap] = g placed at the tap's (strided) window of the padded grid, zeros elsewhere
+    dz = jnp.stack([
+        lax.pad(g, zero, [(0, 0, 0)] + [(lo, n - hi, s - 1) for lo, hi, n, s in
+                                        zip(start, limit, padded, strides)] + [(0, 0, 0)])
+        for start, limit in _tap_windows(kernel.shape[:3], strides, g.shape[1:4])
+    ], axis=-2).reshape(*xp.shape[:4], -1)
+    matrix = _tapsum_matrix(kernel)
+    dxp = lax.dot_general(dz, matrix, (((4,), (1,)), ((), ())))
+    dx = lax.slice(dxp, (0, *(lo for lo, _ in pads), 0),
+                   (x.shape[0], *(lo + n for (lo, _), n in zip(pads, x.shape[1:4])), x.shape[4]))
+    dmatrix = lax.dot_general(xp, dz, (((0, 1, 2, 3), (0, 1, 2, 3)), ((), ())))
+    dk = jnp.moveaxis(dmatrix.reshape(kernel.shape[3], *kernel.shape[:3], kernel.shape[4]), 0, 3)
+    return dx.astype(x.dtype), dk.astype(kernel.dtype)
+
+
+_conv_tapsum.defvjp(_conv_tapsum_fwd, _conv_tapsum_bwd)
+
+
+def _patches_w(xp, kw, stride_w, w_out):
+    """Taps along the last spatial axis into channels: ``(B, D, H, w_out, kw * C)``, (l, c) order."""
+    b, d, h, _, c = xp.shape
+    cols = [lax.slice(xp, (0, 0, 0, l, 0), (b, d, h, l + stride_w * (w_out - 1) + 1, c),
+                      (1, 1, 1, stride_w, 1)) for l in range(kw)]
     return cols[0] if len(cols) == 1 else jnp.concatenate(cols, axis=-1)
 
 
+def _tap_rows(patches, i, j, strides, d_out, h_out):
+    """The rows of `_patches_w` that kernel offset ``(i, j)`` (traced ints) meets:
+    ``(B, d_out, h_out, w_out, kw * C)``."""
+    b, _, _, w_out, kc = patches.shape
+    sizes = (b, strides[0] * (d_out - 1) + 1, strides[1] * (h_out - 1) + 1, w_out, kc)
+    rows = lax.dynamic_slice(patches, (0, i, j, 0, 0), sizes)
+    if strides[0] != 1 or strides[1] != 1:
+        rows = lax.slice(rows, (0,) * 5, sizes, (1, strides[0], strides[1], 1, 1))
+    return rows
+
+
 def _valid_im2col(xp, kernel, strides):
-    """(h, w) patches, then one dot per depth offset, summed; f32 accumulation."""
+    """VALID conv as ``kd * kh`` dots of w-patches with ``kernel[i, j]`` (``kw * C_in`` deep), summed.
+
+    Gathering only the ``kw`` taps of one axis keeps the patch matrix ``kw`` (not 27) times the
+    input and its concatenation cheap; the products accumulate in f32 inside a loop over the
+    ``(i, j)`` offsets, so one product at a time is alive (unrolled, XLA keeps all of them).
+    """
     kd, kh, kw, c_in, c_out = kernel.shape
     d_out, h_out, w_out = (_out_size(n, k, s) for n, k, s in zip(xp.shape[1:4], kernel.shape[:3], strides))
-    patches = _patches_hw(xp, kh, kw, strides[1:], (h_out, w_out))
-    kernel = kernel.reshape(kd, kh * kw * c_in, c_out)
-    y = None
-    for i in range(kd):
-        p = lax.slice_in_dim(patches, i, i + strides[0] * (d_out - 1) + 1, stride=strides[0], axis=1)
-        z = lax.dot_general(p, kernel[i], (((4,), (0,)), ((), ())), preferred_element_type=jnp.float32)
-        y = z if y is None else y + z
-    return y
+    patches = _patches_w(xp, kw, strides[2], w_out)
+    kernel = kernel.reshape(kd * kh, kw * c_in, c_out)
+
+    def accumulate(y, tap):
+        t, k_t = tap
+        rows = _tap_rows(patches, t // kh, t % kh, strides, d_out, h_out)
+        return y + lax.dot_general(rows, k_t, (((4,), (0,)), ((), ())),
+                                   preferred_element_type=jnp.float32), None
+
+    y0 = jnp.zeros((xp.shape[0], d_out, h_out, w_out, c_out), jnp.float32)
+    return lax.scan(accumulate, y0, (jnp.arange(kd * kh), kernel))[0]
 
 
 def _kernel_grad_dots(xp, g, kernel_shape, strides):
-    """d(loss)/d(kernel) of a VALID conv as dots of (h, w) patches with the cotangent ``g``."""
+    """d(loss)/d(kernel) of a VALID conv: per ``(i, j)``, the w-patch rows contracted with ``g``."""
     kd, kh, kw, c_in, c_out = kernel_shape
     d_out, h_out, w_out = g.shape[1:4]
-    patches = _patches_hw(xp, kh, kw, strides[1:], (h_out, w_out))
-    grads = []
-    for i in range(kd):
-        p = lax.slice_in_dim(patches, i, i + strides[0] * (d_out - 1) + 1, stride=strides[0], axis=1)
-        grads.append(lax.dot_general(p, g, (((0, 1, 2, 3), (0, 1, 2, 3)), ((), ())),
-                                     preferred_element_type=jnp.float32))
-    return jnp.stack(grads).reshape(kernel_shape)
+    patches = _patches_w(xp, kw, strides[2], w_out)
+
+    def tap_grad(_, t):
+        rows = _tap_rows(patches, t // kh, t % kh, strides, d_out, h_out)
+        return None, lax.dot_general(rows, g, (((0, 1, 2, 3), (0, 1, 2, 3)), ((), ())),
+                                     preferred_element_type=jnp.float32)
+
+    return lax.scan(tap_grad, None, jnp.arange(kd * kh))[1].reshape(kernel_shape)
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
@@ -243,11 +333,14 @@ def conv3d(
             raise ValueError(f"conv3d: axis {axis} has {n} voxels (+{lo}+{hi} padding), "
                              f"smaller than the kernel size {k}")
     if lowering == "auto":
-        lowering = choose_lowering(x.shape[-1], ksize, strides, mixed_precision=mixed_precision)
+        lowering = choose_lowering(x.shape[-1], kernel.shape[-1], ksize, strides,
+                                   mixed_precision=mixed_precision)
     if lowering == "lax":
         return lax.conv_general_dilated(x, kernel, strides, pads, dimension_numbers=_DIMS_3D)
     if lowering == "conv2d":  # plain autodiff: XLA's 2D conv backward is fast at few channels
         return _valid_conv2d(jnp.pad(x, ((0, 0), *pads, (0, 0))), kernel, strides)
+    if lowering == "tapsum":
+        return _conv_tapsum(x, kernel, strides, pads)
     return _conv_im2col(x, kernel, strides, pads, lowering)
 
 

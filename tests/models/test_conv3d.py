@@ -18,7 +18,7 @@ CASES = [
     ((1, 6, 5, 7, 4), (1, 1, 1), 6, (1, 1, 1), "SAME"),
     ((1, 7, 6, 5, 3), (3, 2, 1), 4, (1, 2, 3), ((1, 2), (0, 1), (2, 0))),
 ]
-F32_LOWERINGS = ("conv2d", "im2col")
+F32_LOWERINGS = ("conv2d", "im2col", "tapsum")
 
 
 def _rel(a, b):
@@ -50,14 +50,21 @@ def _case_arrays(case, seed=0):
     return jnp.asarray(x), jnp.asarray(k, jnp.float32)
 
 
-def _all_cases(lowering):
+def _cases_for(lowering):
+    """Case indices a lowering is checked on: "tapsum" is meant for 3^3-sized kernels (its
+    graph has one slice per tap), the others get every case."""
+    return [i for i, case in enumerate(CASES) if lowering != "tapsum" or np.prod(case[1]) <= 27]
+
+
+def _all_cases(lowering, indices):
     """Per case: (x, k, y, r, (dx, dk)) for the loss sum(r * y), all cases in one jit."""
-    inputs = [_case_arrays(case) for case in CASES]
+    cases = [CASES[i] for i in indices]
+    inputs = [_case_arrays(case) for case in cases]
 
     @jax.jit
     def run(inputs):
         out = []
-        for case, (x, k) in zip(CASES, inputs):
+        for case, (x, k) in zip(cases, inputs):
             _, _, _, strides, padding = case
             y, vjp = jax.vjp(lambda x, k: conv3d(x, k, strides, padding, lowering), x, k)
             r = jax.random.normal(jax.random.key(7), y.shape)
@@ -69,7 +76,7 @@ def _all_cases(lowering):
 
 @pytest.fixture(scope="module")
 def lax_results():
-    return _all_cases("lax")
+    return _all_cases("lax", range(len(CASES)))
 
 
 @pytest.mark.parametrize("index", range(len(CASES)))
@@ -84,13 +91,15 @@ def test_lax_matches_float64_numpy(index, lax_results):
 def test_lowering_matches_lax_forward_and_gradient(lowering, lax_results):
     # f32 lowerings to 1e-4 relative; bf16 operands (8-bit mantissa) to 1e-2.
     tol = 1e-2 if lowering == "im2col_bf16" else 1e-4
-    for case, ref, got in zip(CASES, lax_results, _all_cases(lowering)):
+    indices = _cases_for(lowering)
+    for i, got in zip(indices, _all_cases(lowering, indices)):
+        case, ref = CASES[i], lax_results[i]
         y_ref, (dx_ref, dk_ref) = ref[2], ref[4]
         y, (dx, dk) = got[2], got[4]
         assert y.shape == y_ref.shape and y.dtype == jnp.float32
         assert dx.dtype == jnp.float32 and dk.dtype == jnp.float32
-        for got, want in ((y, y_ref), (dx, dx_ref), (dk, dk_ref)):
-            assert _rel(got, want) < tol, (case, lowering, _rel(got, want))
+        for value, want in ((y, y_ref), (dx, dx_ref), (dk, dk_ref)):
+            assert _rel(value, want) < tol, (case, lowering, _rel(value, want))
 
 
 def test_lowerings_jit_and_second_use_agree():
@@ -118,13 +127,18 @@ def test_module_matches_flax_conv_and_has_its_params():
 
 
 def test_auto_rule():
-    assert choose_lowering(256, (3, 3, 3), (1, 1, 1), backend="gpu") == "lax"
-    assert choose_lowering(256, (3, 3, 3), (1, 1, 1), mixed_precision=True, backend="gpu") == "lax"
+    k3, one = (3, 3, 3), (1, 1, 1)
+    for mixed in (False, True):
+        assert choose_lowering(256, 256, k3, one, mixed_precision=mixed, backend="gpu") == "lax"
+        assert choose_lowering(256, 8, k3, one, mixed_precision=mixed, backend="cpu") == "tapsum"
     for c in (4, 16, 64, 256, 512):
-        for strides in ((1, 1, 1), (2, 2, 2)):
-            # mixed precision is never chosen unless asked for
-            assert choose_lowering(c, (3, 3, 3), strides, backend="cpu") != "im2col_bf16"
-    assert choose_lowering(256, (3, 3, 3), (1, 1, 1), mixed_precision=True, backend="cpu") == "im2col_bf16"
+        for strides in (one, (2, 2, 2)):
+            for kernel in (k3, one):
+                # mixed precision is never chosen unless asked for
+                assert "bf16" not in choose_lowering(c, c, kernel, strides, backend="cpu")
+    assert choose_lowering(256, 256, k3, one, mixed_precision=True, backend="cpu") == "im2col_bf16"
+    assert choose_lowering(4, 64, (7, 7, 7), (2, 2, 2), backend="cpu") == "conv2d"
+    assert choose_lowering(64, 256, one, one, backend="cpu") == "im2col"
 
 
 def test_bad_input_raises():
@@ -139,4 +153,4 @@ def test_bad_input_raises():
         conv3d(jnp.zeros((4, 4, 4, 3)), jnp.zeros((3, 3, 3, 3, 4)))
     with pytest.raises(ValueError, match="padding"):
         conv3d(x, jnp.zeros((3, 3, 3, 3, 4)), padding="FULL")
-    assert set(LOWERINGS) == {"auto", "lax", "conv2d", "im2col", "im2col_bf16"}
+    assert set(LOWERINGS) == {"auto", "lax", "conv2d", "im2col", "im2col_bf16", "tapsum"}
