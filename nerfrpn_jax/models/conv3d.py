@@ -40,6 +40,7 @@ from typing import Any, Callable, Sequence, Union
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
 LOWERINGS = ("auto", "lax", "conv2d", "im2col", "im2col_bf16", "tapsum")
@@ -121,6 +122,17 @@ def _out_size(n: int, k: int, s: int) -> int:
     return (n - k) // s + 1
 
 
+def tie_to(x: jax.Array, cotangent: jax.Array) -> jax.Array:
+    """``x + 0 * cotangent[0]``: the same values, computable only once ``cotangent`` exists.
+
+    XLA:CPU's scheduler is not memory-aware and drops optimisation barriers: work in a
+    backward pass that needs only forward values (patch matrices of saved inputs,
+    rematerialised stages) would otherwise be hoisted into the forward pass and kept alive.
+    XLA does not fold ``0 * v`` for floats, so this data dependency survives.
+    """
+    return x + (0.0 * cotangent.ravel()[0]).astype(x.dtype)
+
+
 def _valid_conv2d(xp, kernel, strides):
     """``kd`` 2D convolutions over (h, w) with the (strided) depth slices folded into the batch."""
     kd = kernel.shape[0]
@@ -175,7 +187,7 @@ def _conv_tapsum_fwd(x, kernel, strides, pads):
 
 def _conv_tapsum_bwd(strides, pads, res, g):
     x, kernel = res
-    xp = jnp.pad(x, ((0, 0), *pads, (0, 0)))
+    xp = jnp.pad(tie_to(x, g), ((0, 0), *pads, (0, 0)))
     padded = xp.shape[1:4]
     zero = jnp.zeros((), g.dtype)
     # dz[tap] = g placed at the tap's (strided) window of the padded grid, zeros elsewhere
@@ -292,7 +304,7 @@ def _conv_im2col_bwd(strides, pads, lowering, res, g):
     dx = lax.slice(dxp, (0, pads[0][0], pads[1][0], pads[2][0], 0),
                    (dxp.shape[0], pads[0][0] + xo.shape[1], pads[1][0] + xo.shape[2],
                     pads[2][0] + xo.shape[3], dxp.shape[4]))
-    dk = _kernel_grad_dots(jnp.pad(xo, ((0, 0), *pads, (0, 0))), g, ko.shape, strides)
+    dk = _kernel_grad_dots(jnp.pad(tie_to(xo, g), ((0, 0), *pads, (0, 0))), g, ko.shape, strides)
     return dx.astype(x_tag.dtype), dk.astype(k_tag.dtype)
 
 
@@ -386,3 +398,45 @@ class Conv3D(nn.Module):
         if bias is not None:
             y = y + bias.reshape((1,) * (y.ndim - 1) + (-1,))
         return y
+
+
+def remat_call(module: nn.Module, train: bool, x: jax.Array, *extra: jax.Array) -> jax.Array:
+    """``module(x, train, *extra)``, recomputed in the backward pass instead of storing its
+    activations (gradient checkpointing of one backbone stage).
+
+    ``jax.checkpoint`` / ``nn.remat`` save nothing on XLA:CPU: the CPU pipeline drops the
+    optimisation barriers, CSE merges the recomputation with the forward pass, and what it
+    keeps is scheduled early (measured with ``memory_analysis()``: identical temporaries).
+    Here the recomputation runs inside a custom VJP whose input is `tie_to` the incoming
+    cotangent, so it can only run once that stage's backward pass starts.
+
+    Args:
+      module: a bound submodule taking ``(x, train, *extra)`` and returning one array. Its
+        non-param collections (BatchNorm ``batch_stats``) update as usual when ``train``.
+      train: static flag passed through.
+      x: the activation (float).
+      extra: more non-differentiable inputs (integer arrays such as PRNG key data).
+    """
+    detached = module.clone(parent=None)
+
+    def run(variables, params, x, extra):
+        state = {k: v for k, v in variables.items() if k != "params"}
+        mutable = ["batch_stats"] if train and "batch_stats" in state else False
+        out = detached.apply({"params": params, **state}, x, train, *extra, mutable=mutable)
+        return out[0] if mutable else out
+
+    def fn(mdl, x, *extra):
+        return mdl(x, train, *extra)
+
+    def fwd(mdl, x, *extra):
+        return mdl(x, train, *extra), (mdl.variables, x, extra)
+
+    def bwd(res, ct):
+        variables, x, extra = res
+        x = tie_to(x, ct)
+        _, vjp = jax.vjp(lambda p, x: run(variables, p, x, extra), variables["params"], x)
+        d_params, dx = vjp(ct)
+        no_grads = tuple(np.zeros(e.shape, jax.dtypes.float0) for e in extra)
+        return ({"params": d_params}, dx, *no_grads)
+
+    return nn.custom_vjp(fn, forward_fn=fwd, backward_fn=bwd)(module, x, *extra)

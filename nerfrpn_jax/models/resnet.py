@@ -13,7 +13,7 @@ by BatchNorm):
 
 For 4 input channels this has 46,220,928 parameters (BatchNorm running statistics not
 counted). ``width_mult`` scales the widths, ``depth_mult`` the blocks per stage, ``remat``
-recomputes each stage in the backward pass.
+recomputes the stem and each stage in the backward pass (`remat_call`).
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from typing import Any
 import flax.linen as nn
 import jax
 
-from nerfrpn_jax.models.conv3d import Conv3D
+from nerfrpn_jax.models.conv3d import Conv3D, remat_call
 from nerfrpn_jax.models.padding import validate_grid
 
 BLOCKS = (3, 4, 6, 3)
@@ -36,6 +36,23 @@ _CONV_INIT = nn.initializers.variance_scaling(2.0, "fan_out", "normal")
 
 def _scaled(n: int, mult: float) -> int:
     return max(1, int(round(n * mult)))
+
+
+class Stem(nn.Module):
+    """Conv 7^3 stride 2 padding 3 (no bias), BN, ReLU, max-pool 3^3 stride 2 padding 1."""
+
+    features: int
+    lowering: str = "auto"
+    mixed_precision: bool = False
+    dtype: Any = None
+
+    @nn.compact
+    def __call__(self, x: jax.Array, train: bool) -> jax.Array:
+        x = Conv3D(self.features, 7, 2, 3, use_bias=False, kernel_init=_CONV_INIT, lowering=self.lowering,
+                   mixed_precision=self.mixed_precision, dtype=self.dtype, name="conv")(x)
+        x = nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=1e-5,
+                         dtype=self.dtype, name="bn")(x)
+        return nn.max_pool(nn.relu(x), (3, 3, 3), (2, 2, 2), padding=((1, 1),) * 3)
 
 
 class Bottleneck(nn.Module):
@@ -92,7 +109,7 @@ class ResNet50(nn.Module):
     Attributes:
       width_mult, depth_mult: scale widths / blocks per stage (1.0 = the paper's model).
       lowering, mixed_precision: passed to every `Conv3D`.
-      remat: rematerialise each stage in the backward pass.
+      remat: rematerialise the stem and each stage in the backward pass.
       dtype: computation dtype (None: inferred).
     """
 
@@ -111,15 +128,12 @@ class ResNet50(nn.Module):
     def __call__(self, x: jax.Array, train: bool = False) -> list[jax.Array]:
         validate_grid(x, self.feature_strides[-1], "ResNet50")
         conv = dict(lowering=self.lowering, mixed_precision=self.mixed_precision, dtype=self.dtype)
-        x = Conv3D(_scaled(STEM_WIDTH, self.width_mult), 7, 2, 3, use_bias=False,
-                   kernel_init=_CONV_INIT, name="stem", **conv)(x)
-        x = nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=1e-5,
-                         dtype=self.dtype, name="stem_bn")(x)
-        x = nn.max_pool(nn.relu(x), (3, 3, 3), (2, 2, 2), padding=((1, 1),) * 3)
-        stage_cls = nn.remat(ResNetStage, static_argnums=(2,)) if self.remat else ResNetStage
+        call = (lambda block, x: remat_call(block, train, x)) if self.remat else (
+            lambda block, x: block(x, train))
+        x = call(Stem(_scaled(STEM_WIDTH, self.width_mult), name="stem", **conv), x)
         features = []
         for i, (planes, blocks) in enumerate(zip(PLANES, BLOCKS)):
-            x = stage_cls(_scaled(planes, self.width_mult), _scaled(blocks, self.depth_mult),
-                          1 if i == 0 else 2, name=f"stage{i + 1}", **conv)(x, train)
+            x = call(ResNetStage(_scaled(planes, self.width_mult), _scaled(blocks, self.depth_mult),
+                                 1 if i == 0 else 2, name=f"stage{i + 1}", **conv), x)
             features.append(x)
         return features

@@ -13,6 +13,8 @@ Layer structure (``width_mult = depth_mult = 1``):
 * stochastic depth: rates rising linearly from 0 to 0.1 over all blocks, applied per sample
   when ``train`` (needs a ``'dropout'`` rng), identity otherwise.
 
+``remat`` recomputes each stage in the backward pass (`remat_call`).
+
 For 4 input channels this has 50,458,422 parameters. All LayerNorms use epsilon 1e-5.
 
 Windows and grids that do not divide: a window never exceeds the grid (an axis of ``n <= 4``
@@ -31,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from nerfrpn_jax.models.conv3d import Conv3D
+from nerfrpn_jax.models.conv3d import Conv3D, remat_call
 from nerfrpn_jax.models.padding import validate_grid
 
 EMBED_DIM = 96
@@ -98,18 +100,16 @@ def window_groups(padded: Sequence[int], valid: Sequence[int], window: Sequence[
     return part(region), part(real)
 
 
-class DropPath(nn.Module):
-    """Stochastic depth: zero a sample's residual branch with probability ``rate`` (train only)."""
-
-    rate: float
-
-    @nn.compact
-    def __call__(self, x: jax.Array, train: bool) -> jax.Array:
-        if not train or self.rate == 0.0:
-            return x
-        keep = 1.0 - self.rate
-        mask = jax.random.bernoulli(self.make_rng("dropout"), keep, (x.shape[0],) + (1,) * (x.ndim - 1))
-        return jnp.where(mask, x / keep, 0.0).astype(x.dtype)
+def drop_path(x: jax.Array, rate: float, train: bool, key: jax.Array | None) -> jax.Array:
+    """Stochastic depth: zero a sample's residual branch with probability ``rate`` and scale
+    the kept ones by ``1 / (1 - rate)`` when ``train``; identity otherwise."""
+    if not train or rate == 0.0:
+        return x
+    if key is None:
+        raise ValueError("SwinS: training with stochastic depth needs a 'dropout' rng")
+    keep = 1.0 - rate
+    mask = jax.random.bernoulli(key, keep, (x.shape[0],) + (1,) * (x.ndim - 1))
+    return jnp.where(mask, x / keep, 0.0).astype(x.dtype)
 
 
 class WindowAttention3D(nn.Module):
@@ -152,7 +152,9 @@ class SwinBlock3D(nn.Module):
     dtype: Any = None
 
     @nn.compact
-    def __call__(self, x: jax.Array, train: bool) -> jax.Array:
+    def __call__(self, x: jax.Array, train: bool, key: jax.Array | None = None) -> jax.Array:
+        """``key``: PRNG key for stochastic depth (needed when training with ``drop_path > 0``)."""
+        keys = (None, None) if key is None else tuple(jax.random.split(key))
         b, d, h, w, c = x.shape
         dims = (d, h, w)
         window = tuple(min(self.window, n) for n in dims)
@@ -173,12 +175,12 @@ class SwinBlock3D(nn.Module):
         y = window_reverse(y, window, (b,) + padded)
         if any(shift):
             y = jnp.roll(y, shift, axis=(1, 2, 3))
-        x = x + DropPath(self.drop_path, name="drop_path1")(y[:, :d, :h, :w], train)
+        x = x + drop_path(y[:, :d, :h, :w], self.drop_path, train, keys[0])
 
         y = _layer_norm(self.dtype, "norm2")(x)
         y = nn.Dense(int(c * self.mlp_ratio), dtype=self.dtype, kernel_init=_DENSE_INIT, name="fc1")(y)
         y = nn.Dense(c, dtype=self.dtype, kernel_init=_DENSE_INIT, name="fc2")(nn.gelu(y, approximate=False))
-        return x + DropPath(self.drop_path, name="drop_path2")(y, train)
+        return x + drop_path(y, self.drop_path, train, keys[1])
 
 
 class PatchMerging3D(nn.Module):
@@ -208,12 +210,15 @@ class SwinStage(nn.Module):
     dtype: Any = None
 
     @nn.compact
-    def __call__(self, x: jax.Array, train: bool) -> jax.Array:
+    def __call__(self, x: jax.Array, train: bool, key_data: jax.Array | None = None) -> jax.Array:
+        """``key_data``: raw PRNG key data (uint32) for stochastic depth, or None."""
         if self.merge:
             x = PatchMerging3D(self.dim, dtype=self.dtype, name="merge")(x)
+        key = None if key_data is None else jax.random.wrap_key_data(key_data)
         for i, rate in enumerate(self.drop_paths):
             x = SwinBlock3D(self.num_heads, self.window, shifted=i % 2 == 1, mlp_ratio=self.mlp_ratio,
-                            drop_path=rate, dtype=self.dtype, name=f"block{i + 1}")(x, train)
+                            drop_path=rate, dtype=self.dtype, name=f"block{i + 1}")(
+                x, train, None if key is None else jax.random.fold_in(key, i))
         return x
 
 
@@ -259,12 +264,15 @@ class SwinS(nn.Module):
         x = Conv3D(dims[0], self.patch_size, self.patch_size, "VALID", lowering=self.lowering,
                    mixed_precision=self.mixed_precision, dtype=self.dtype, name="patch_embed")(x)
         x = _layer_norm(self.dtype, "patch_norm")(x)
-        stage_cls = nn.remat(SwinStage, static_argnums=(2,)) if self.remat else SwinStage
+        # explicit keys, so a rematerialised stage redraws the same stochastic-depth masks
+        key = self.make_rng("dropout") if train and self.drop_path_rate > 0 else None
         features, start = [], 0
         for i, (dim, heads, depth) in enumerate(zip(dims, NUM_HEADS, depths)):
-            x = stage_cls(dim, heads, tuple(rates[start:start + depth]), merge=i > 0,
-                          window=self.window, mlp_ratio=self.mlp_ratio, dtype=self.dtype,
-                          name=f"stage{i + 1}")(x, train)
+            stage = SwinStage(dim, heads, tuple(rates[start:start + depth]), merge=i > 0,
+                              window=self.window, mlp_ratio=self.mlp_ratio, dtype=self.dtype,
+                              name=f"stage{i + 1}")
+            extra = () if key is None else (jax.random.key_data(jax.random.fold_in(key, i)),)
+            x = remat_call(stage, train, x, *extra) if self.remat else stage(x, train, *extra)
             features.append(x)
             start += depth
         return features

@@ -16,8 +16,8 @@ counted). ``stem=False`` drops the stem like the authors' code does for grids be
 the strides are then 1/2/4/8, stated by `feature_strides`, never changed silently.
 
 ``width_mult`` scales every width, ``depth_mult`` the number of convs per stage (stage 1
-keeps its first half at the narrower width); ``remat`` recomputes each stage in the
-backward pass (``jax.checkpoint``) to save memory.
+keeps its first half at the narrower width); ``remat`` recomputes the stem and each stage
+in the backward pass (`remat_call`) to save memory.
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ from typing import Any, Sequence
 import flax.linen as nn
 import jax
 
-from nerfrpn_jax.models.conv3d import Conv3D
+from nerfrpn_jax.models.conv3d import Conv3D, remat_call
 from nerfrpn_jax.models.padding import validate_grid
 
 STAGE_WIDTHS = ((64, 64, 128, 128), (256,) * 4, (512,) * 4, (512,) * 4)
@@ -91,7 +91,7 @@ class VGG19(nn.Module):
       width_mult, depth_mult: scale widths / convs per stage (1.0 = the paper's model).
       stem: use the stride-2 7^3 stem + max-pool (strides 4/8/16/32); False gives 1/2/4/8.
       lowering, mixed_precision: passed to every `Conv3D`.
-      remat: rematerialise each stage in the backward pass.
+      remat: rematerialise the stem and each stage in the backward pass.
       dtype: computation dtype (None: inferred).
     """
 
@@ -122,12 +122,13 @@ class VGG19(nn.Module):
     def __call__(self, x: jax.Array, train: bool = False) -> list[jax.Array]:
         validate_grid(x, self.feature_strides[-1], "VGG19")
         conv = dict(lowering=self.lowering, mixed_precision=self.mixed_precision, dtype=self.dtype)
+        call = (lambda block, x: remat_call(block, train, x)) if self.remat else (
+            lambda block, x: block(x, train))
         if self.stem:
-            x = ConvBNReLU(_scaled(STEM_WIDTH, self.width_mult), 7, 2, 3, name="stem", **conv)(x, train)
+            x = call(ConvBNReLU(_scaled(STEM_WIDTH, self.width_mult), 7, 2, 3, name="stem", **conv), x)
             x = nn.max_pool(x, (3, 3, 3), (2, 2, 2), padding=((1, 1),) * 3)
-        stage_cls = nn.remat(VGGStage, static_argnums=(2,)) if self.remat else VGGStage
         features = []
         for i, widths in enumerate(self.stage_widths()):
-            x = stage_cls(widths, pool=i > 0, name=f"stage{i + 1}", **conv)(x, train)
+            x = call(VGGStage(widths, pool=i > 0, name=f"stage{i + 1}", **conv), x)
             features.append(x)
         return features

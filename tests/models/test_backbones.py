@@ -108,20 +108,24 @@ def test_small_variant_real_forward_non_cubic(name):
         assert all(jax.tree.leaves(moved))
 
 
-def test_remat_gives_the_same_gradients():
+@pytest.mark.parametrize("name", ["vgg19", "swin_s"])
+def test_remat_gives_the_same_gradients_and_state(name):
     grid = jnp.asarray(np.random.default_rng(0).random((1, 32, 32, 32, 4)), jnp.float32)
-    grads = []
+    kwargs = dict(width_mult=0.125, depth_mult=0.25) if name == "vgg19" else dict(width_mult=0.125, depth_mult=0.12)
+    results = []
     for remat in (False, True):
-        model = build_backbone("vgg19", width_mult=0.125, depth_mult=0.25, remat=remat, lowering="lax")
+        model = build_backbone(name, remat=remat, lowering="lax", **kwargs)
         variables = _random_variables(model.init, grid)
 
         def loss(params):
-            outs, _ = model.apply({**variables, "params": params}, grid, train=True, mutable=["batch_stats"])
-            return sum(jnp.mean(o ** 2) for o in outs)
+            # train mode: BatchNorm statistics update, Swin's stochastic depth draws masks
+            outs, state = model.apply({**variables, "params": params}, grid, train=True,
+                                      mutable=["batch_stats"], rngs={"dropout": jax.random.key(5)})
+            return sum(jnp.mean(o ** 2) for o in outs), state
 
-        grads.append(jax.jit(jax.grad(loss))(variables["params"]))
-    assert jax.tree.structure(grads[0]) == jax.tree.structure(grads[1])
-    for a, b in zip(jax.tree.leaves(grads[0]), jax.tree.leaves(grads[1])):
+        results.append(jax.jit(jax.grad(loss, has_aux=True))(variables["params"]))
+    assert jax.tree.structure(results[0]) == jax.tree.structure(results[1])
+    for a, b in zip(jax.tree.leaves(results[0]), jax.tree.leaves(results[1])):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
 
 

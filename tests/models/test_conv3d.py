@@ -6,7 +6,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from nerfrpn_jax.models.conv3d import LOWERINGS, Conv3D, choose_lowering, conv3d, resolve_padding
+from nerfrpn_jax.models.conv3d import (LOWERINGS, Conv3D, choose_lowering, conv3d, remat_call,
+                                       resolve_padding)
 
 # (input shape (B, D, H, W, C_in), kernel (kd, kh, kw), C_out, strides, padding): non-cubic
 # grids, even and odd sizes, 1/3/4/7 kernels, mixed strides, explicit asymmetric padding.
@@ -154,3 +155,45 @@ def test_bad_input_raises():
     with pytest.raises(ValueError, match="padding"):
         conv3d(x, jnp.zeros((3, 3, 3, 3, 4)), padding="FULL")
     assert set(LOWERINGS) == {"auto", "lax", "conv2d", "im2col", "im2col_bf16", "tapsum"}
+
+
+class _Block(nn.Module):
+    """Three conv + BatchNorm + ReLU layers: activation-heavy, few parameters."""
+
+    @nn.compact
+    def __call__(self, x, train):
+        for _ in range(3):
+            x = Conv3D(x.shape[-1], lowering="lax")(x)
+            x = nn.relu(nn.BatchNorm(use_running_average=not train)(x))
+        return x
+
+
+class _Net(nn.Module):
+    remat: bool
+
+    @nn.compact
+    def __call__(self, x, train):
+        for i in range(4):
+            block = _Block(name=f"block{i}")
+            x = remat_call(block, train, x) if self.remat else block(x, train)
+        return x
+
+
+def test_remat_call_same_gradients_and_state_fewer_temporaries():
+    x = jnp.asarray(np.random.default_rng(0).normal(size=(1, 16, 16, 16, 16)), jnp.float32)
+    variables = jax.eval_shape(lambda k, x: _Net(False).init(k, x, False), jax.random.key(0), x)
+    rng = np.random.default_rng(1)
+    variables = jax.tree.map(lambda s: jnp.asarray(rng.normal(size=s.shape) * 0.1 + 1, jnp.float32), variables)
+    results, temps = [], []
+    for remat in (False, True):
+        def loss(params, remat=remat):
+            y, state = _Net(remat).apply({**variables, "params": params}, x, True, mutable=["batch_stats"])
+            return jnp.mean(y ** 2), state
+
+        step = jax.jit(jax.grad(loss, has_aux=True)).lower(variables["params"]).compile()
+        temps.append(step.memory_analysis().temp_size_in_bytes)
+        results.append(step(variables["params"]))
+    for a, b in zip(jax.tree.leaves(results[0]), jax.tree.leaves(results[1])):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+    # 12 stored conv activations become 4 block inputs + one block's recomputation
+    assert temps[1] < 0.6 * temps[0], temps
