@@ -4,8 +4,14 @@ A ``G^3`` grid of cells spans the scene's world box. Each cell keeps an exponent
 maximum of the field's density: an update decays every cell by ``decay`` and takes the
 maximum with the density at one random point inside each of a random subset of cells.
 A cell is occupied when its density exceeds ``min(threshold, mean density)`` (the mean
-keeps some cells occupied while the field is still blank). Until the first update every
-cell is occupied, so the renderer degrades to stratified sampling.
+keeps some cells occupied while the field is still blank).
+
+The grid starts with every cell occupied at ``initial_density``, above the threshold: a
+cell the field leaves empty only drops out after ``log(initial / threshold) / -log(decay)``
+updates, which gives the blank field time to grow density wherever there is matter (a
+cell dropped too early would never be sampled again). Each cell also keeps the last
+density evaluated in it (``recent``), which follows the field without the moving max's
+lag; the renderer's transmittance estimate uses it.
 
 Densities are per field unit length (see `nerfrpn_jax.nerf.field`); the default threshold
 is instant-ngp's, an optical depth of 0.01 over its minimum step ``sqrt(3) / 1024`` of the
@@ -31,30 +37,36 @@ class OccupancyConfig:
       decay: per-update decay of the stored densities.
       threshold: density (per field unit) above which a cell is occupied.
       update_fraction: fraction of cells evaluated per update (the rest only decay).
+      initial_density: density every cell starts with (see the module docstring).
     """
 
     resolution: int = 64
     decay: float = 0.95
     threshold: float = 0.01 / (math.sqrt(3.0) / 1024.0)
     update_fraction: float = 0.25
+    initial_density: float = 16.0
 
 
 class OccupancyGrid(NamedTuple):
     """density: (G, G, G) float32 moving max of sigma; occupied: (G, G, G) bool;
-    bbox_min, bbox_max: (3,) float32 world box (metres) spanned by the grid, axes (x, y, z)."""
+    recent: (G, G, G) float32 last sigma evaluated per cell;
+    bbox_min, bbox_max: (3,) float32 world box (metres) spanned by the grid, axes (x, y, z).
+    Densities are per field unit length."""
 
     density: jax.Array
     occupied: jax.Array
+    recent: jax.Array
     bbox_min: jax.Array
     bbox_max: jax.Array
 
 
 def init_grid(config: OccupancyConfig, bbox_min, bbox_max) -> OccupancyGrid:
-    """A grid with every cell occupied and no density seen yet."""
+    """A grid with every cell occupied at ``config.initial_density``."""
     g = config.resolution
     return OccupancyGrid(
-        density=jnp.zeros((g, g, g), jnp.float32),
+        density=jnp.full((g, g, g), config.initial_density, jnp.float32),
         occupied=jnp.ones((g, g, g), bool),
+        recent=jnp.full((g, g, g), config.initial_density, jnp.float32),
         bbox_min=jnp.asarray(bbox_min, jnp.float32),
         bbox_max=jnp.asarray(bbox_max, jnp.float32),
     )
@@ -67,12 +79,22 @@ def cell_of(grid: OccupancyGrid, points: jax.Array) -> jax.Array:
     return jnp.clip(jnp.floor(rel * g).astype(jnp.int32), 0, g - 1)
 
 
-def is_occupied(grid: OccupancyGrid, points: jax.Array) -> jax.Array:
-    """(..., 3) world points -> (...,) bool; points outside the box are not occupied."""
+def lookup(grid: OccupancyGrid, points: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(..., 3) world points -> occupied (...,) bool and recent density (...,) float32.
+
+    Points outside the box are not occupied and have density 0.
+    """
     rel = (points - grid.bbox_min) / (grid.bbox_max - grid.bbox_min)
     inside = jnp.all((rel >= 0.0) & (rel < 1.0), axis=-1)
     c = cell_of(grid, points)
-    return inside & grid.occupied[c[..., 0], c[..., 1], c[..., 2]]
+    occupied = inside & grid.occupied[c[..., 0], c[..., 1], c[..., 2]]
+    density = jnp.where(inside, grid.recent[c[..., 0], c[..., 1], c[..., 2]], 0.0)
+    return occupied, density
+
+
+def is_occupied(grid: OccupancyGrid, points: jax.Array) -> jax.Array:
+    """(..., 3) world points -> (...,) bool; points outside the box are not occupied."""
+    return lookup(grid, points)[0]
 
 
 def update(
@@ -95,8 +117,9 @@ def update(
     flat = grid.density.reshape(-1) * config.decay
     flat = flat.at[cells].max(sigma)
     density = flat.reshape(g, g, g)
+    recent = grid.recent.reshape(-1).at[cells].set(sigma).reshape(g, g, g)
     threshold = jnp.minimum(config.threshold, density.mean())
-    return grid._replace(density=density, occupied=density > threshold)
+    return grid._replace(density=density, occupied=density > threshold, recent=recent)
 
 
 def occupied_fraction(grid: OccupancyGrid) -> jax.Array:

@@ -4,7 +4,12 @@ Every ray gets the same number of field evaluations ``n_samples`` (K), so the tr
 has one shape. Placement along a ray inside the scene box ``[t_near, t_far]``:
 
 1. ``n_candidates`` (C) equal bins split the ray; the bin centres are looked up in the
-   occupancy grid (a gather, no network), giving ``n`` occupied bins.
+   occupancy grid (a gather, no network). A bin is kept when its cell is occupied and the
+   transmittance estimated from the grid's stored densities in front of it is above
+   ``transmittance_min``: bins far behind the first surface get no samples. Each grid
+   cell contributes at most ``cell_tau_cap`` optical depth to that estimate, so a cell
+   made dense by a thin structure (a chair leg) cannot hide what lies behind it; the
+   estimate only cuts a ray after a few dense cells. This gives ``n`` kept bins.
 2. If ``n <= K``, slot j takes the j-th occupied bin (slots j >= n are masked out) and a
    step of one bin. If ``n > K``, the occupied bins are subsampled evenly: slot j takes
    occupied bin ``floor((j + u) n / K)`` and stands for ``n / K`` bins of length. Either
@@ -12,9 +17,15 @@ has one shape. Placement along a ray inside the scene box ``[t_near, t_far]``:
 3. The point is placed at a uniform random (training) or central (evaluation) offset
    inside its bin.
 
-With a blank occupancy grid (all cells occupied) this is stratified sampling with K strata;
-as the grid empties, samples concentrate where there is matter. `stratified_samples` is
+With a blank occupancy grid (all cells occupied) and no transmittance cut this is stratified
+sampling with K strata (the grid's initial density makes the cut end rays part-way); as the
+grid empties, samples concentrate where there is matter. `stratified_samples` is
 the plain scheme without skipping (the benchmark's baseline).
+
+Compaction: rays differ in how many of their K slots are valid. In training,
+`render_rays` evaluates the field only at the first ``R * sample_budget`` valid samples
+of the batch (a static-size buffer, scattered back to (R, K)); rays that did not fit are
+left out of the loss. So K can be generous while the cost per step stays fixed.
 
 Compositing: ``alpha_i = 1 - exp(-sigma_i dt_i)`` with ``dt`` in field units (world
 metres times the frame's scale), ``T_i = exp(-sum_{j<i} sigma_j dt_j)``, weights
@@ -42,12 +53,20 @@ class RenderConfig:
       near: minimum distance from the ray origin, metres.
       skip_empty: place samples with the occupancy grid (`occupied_samples`); False gives
         plain stratified sampling (`stratified_samples`, n_candidates unused).
+      transmittance_min: bins behind an estimated transmittance below this get no samples
+        (0 disables the cut).
+      cell_tau_cap: most optical depth one occupancy cell adds to the estimate.
+      sample_budget: average field evaluations per ray when training (0: all n_samples
+        slots); see `render_rays`.
     """
 
     n_candidates: int = 256
-    n_samples: int = 24
+    n_samples: int = 32
     near: float = 0.02
     skip_empty: bool = True
+    transmittance_min: float = 1e-4
+    cell_tau_cap: float = 4.0
+    sample_budget: int = 16
 
 
 class Samples(NamedTuple):
@@ -79,16 +98,28 @@ def ray_box(origins, directions, bbox_min, bbox_max, near: float):
 
 def occupied_samples(
     key, grid: occupancy.OccupancyGrid, origins, directions, t_near, t_far, config: RenderConfig,
-    randomized: bool = True,
+    randomized: bool = True, length_scale: float = 1.0,
 ) -> Samples:
-    """K samples per ray in the occupied part of [t_near, t_far] (see the module docstring)."""
+    """K samples per ray in the occupied part of [t_near, t_far] (see the module docstring).
+
+    ``length_scale`` converts world metres to the length unit of the grid's densities
+    (the field's scale).
+    """
     c, k = config.n_candidates, config.n_samples
     r = origins.shape[0]
     length = jnp.maximum(t_far - t_near, 0.0)
     step = length / c  # (R,)
     centres = t_near[:, None] + (jnp.arange(c) + 0.5) * step[:, None]  # (R, C)
     points = origins[:, None, :] + centres[..., None] * directions[:, None, :]
-    occ = occupancy.is_occupied(grid, points) & (length[:, None] > 0)  # (R, C)
+    occ, density = occupancy.lookup(grid, points)
+    occ = occ & (length[:, None] > 0)  # (R, C)
+    if config.transmittance_min > 0:
+        cell = jnp.min(grid.bbox_max - grid.bbox_min) / grid.occupied.shape[0]
+        bin_cap = config.cell_tau_cap * step / cell  # (R,) optical depth cap per bin
+        tau = jnp.minimum(density * (step * length_scale)[:, None], bin_cap[:, None])
+        tau = jnp.where(occ, tau, 0.0)
+        before = jnp.cumsum(tau, axis=-1) - tau
+        occ = occ & (before < -jnp.log(config.transmittance_min))
     counts = jnp.cumsum(occ.astype(jnp.int32), axis=-1)  # inclusive rank + 1
     n = counts[:, -1]  # (R,)
     stride = jnp.maximum(n / k, 1.0)  # bins per slot
@@ -153,17 +184,47 @@ def render_rays(
     origins,
     directions,
     background,
+    sample_budget: int = 0,
 ):
     """Evaluates the field at the samples and composites.
 
+    Args:
+      samples: (R, K) sample positions and validity.
+      origins, directions: (R, 3) world rays.
+      background: (3,) or (R, 3).
+      sample_budget: 0 evaluates the field at all R * K slots. Otherwise only the first
+        ``R * sample_budget`` valid samples of the batch (in ray order) are evaluated
+        (compacted into a buffer of that static size); rays with valid samples beyond
+        the budget are flagged incomplete (their colour is not trustworthy).
+
     Returns:
-      dict with rgb (R, 3), depth (R,) metres, opacity (R,), weights (R, K).
+      dict with rgb (R, 3), depth (R,) metres, opacity (R,), weights (R, K), complete
+      (R,) bool and evaluated (scalar, samples the field was evaluated at).
     """
+    r, k = samples.t.shape
     points = origins[:, None, :] + samples.t[..., None] * directions[:, None, :]
-    dirs = jnp.broadcast_to(directions[:, None, :], points.shape)
-    sigma, rgb = field_lib.evaluate(params, field_config, points, dirs)
-    weights = compositing_weights(
-        sigma, field_lib.density_lengths(field_config, samples.dt), samples.valid
-    )
+    budget = r * sample_budget
+    if sample_budget <= 0 or budget >= r * k:
+        dirs = jnp.broadcast_to(directions[:, None, :], points.shape)
+        sigma, rgb = field_lib.evaluate(params, field_config, points, dirs)
+        valid = samples.valid
+        complete = jnp.ones((r,), bool)
+        evaluated = jnp.asarray(r * k)
+    else:
+        flat_valid = samples.valid.reshape(-1)
+        # Indices of the first `budget` valid slots; padding points at a dummy slot r * k.
+        idx = jnp.nonzero(flat_valid, size=budget, fill_value=r * k)[0]
+        pad = lambda a: jnp.concatenate([a, jnp.zeros((1,) + a.shape[1:], a.dtype)])  # noqa: E731
+        pts = pad(points.reshape(-1, 3))[idx]
+        dirs = pad(jnp.repeat(directions, k, axis=0))[idx]
+        sigma_c, rgb_c = field_lib.evaluate(params, field_config, pts, dirs)
+        sigma = jnp.zeros((r * k + 1,), sigma_c.dtype).at[idx].set(sigma_c)[:-1].reshape(r, k)
+        rgb = jnp.zeros((r * k + 1, 3), rgb_c.dtype).at[idx].set(rgb_c)[:-1].reshape(r, k, 3)
+        included = jnp.zeros((r * k + 1,), bool).at[idx].set(True)[:-1].reshape(r, k)
+        valid = samples.valid & included
+        complete = jnp.all(included | ~samples.valid, axis=-1)
+        evaluated = jnp.minimum(jnp.sum(flat_valid), budget)
+    weights = compositing_weights(sigma, field_lib.density_lengths(field_config, samples.dt), valid)
     colour, depth, acc = composite(weights, rgb, samples.t, background)
-    return {"rgb": colour, "depth": depth, "opacity": acc, "weights": weights}
+    return {"rgb": colour, "depth": depth, "opacity": acc, "weights": weights,
+            "complete": complete, "evaluated": evaluated}

@@ -9,9 +9,17 @@ A run folder (``RUN_DIR``) holds
 
 The train step is one jitted pure function ``(state, grid, batch, key) -> (state, stats)``.
 Ray batches are drawn on the host (uniform over all training pixels), so the compiled
-step does not depend on the number of images. With images that have an alpha channel the
-background is a random colour per ray (and the target is composited onto it), otherwise a
-fixed colour (`TrainConfig.background`).
+step does not depend on the number of images.
+
+Backgrounds: with images that have an alpha channel the background is a random colour per
+ray (and the target is composited onto it). With depth maps, pixels of depth 0 are misses
+(they saw no surface): the fixed background is their median colour, they keep it in
+training, and rays that hit something get a random background so that they must become
+opaque. Otherwise the background is `TrainConfig.background`.
+
+Losses: photometric MSE; with depth, the L1 error of the rendered depth, a window term
+that concentrates each ray's weights near the known surface, the misses' opacity, and
+optionally a solidity prior behind surfaces (see `TrainConfig`).
 """
 
 from __future__ import annotations
@@ -46,7 +54,25 @@ class TrainConfig:
       lr, lr_final: Adam learning rate, decayed exponentially from lr to lr_final.
       adam_b1, adam_b2, adam_eps: Adam moments (instant-ngp: 0.9, 0.99, 1e-15).
       mlp_weight_decay: L2 on the MLP weights (not the hash table), instant-ngp's 1e-6.
-      depth_weight: weight of the L1 depth loss (in field units) when depth is given.
+      depth_weight: with depth given, weight of the L1 error of the rendered (expected)
+        depth, in field units.
+      depth_window_weight: with depth given, weight of one minus the share of a ray's
+        compositing weight within ``depth_window`` metres of the known surface (each
+        sample counted by the overlap of its interval with the window): sharp surfaces.
+      depth_window: half width of that window, metres.
+      empty_weight: with depth given, pixels of depth 0 saw no surface ("misses"): their
+        opacity is penalised with this weight (0 to treat depth 0 as unknown only).
+      solid_weight: with depth given, weight of a hinge pulling the log density (field
+        units) up to ``solid_log_density`` at a random point within ``solid_depth``
+        metres behind the known surface (past the depth window): a prior that objects are
+        solid, as the oracle grids are. Free-space evidence from other views opposes it
+        where the prior is wrong (thin parts).
+      solid_depth, solid_log_density: see solid_weight (metres; log of density per
+        field unit, 6.0 is sigma ~ 400, alpha(delta = 0.01) ~ 0.98).
+      background_from_misses: with depth given, the fixed background colour is the median
+        colour of the misses (when at least 0.1% of pixels are misses).
+      random_background_for_hits: with depth given, training rays that hit a surface get a
+        random background colour (so they must become opaque), misses the fixed one.
       occupancy_every: steps between occupancy-grid updates.
       occupancy_start: first step with an update (before it all cells are occupied).
       background: (3,) colour behind the scene for images without alpha, and for eval.
@@ -65,8 +91,16 @@ class TrainConfig:
     adam_eps: float = 1e-15
     mlp_weight_decay: float = 1e-6
     depth_weight: float = 0.1
+    depth_window_weight: float = 0.1
+    depth_window: float = 0.03
+    empty_weight: float = 0.1
+    solid_weight: float = 0.001
+    solid_depth: float = 0.05
+    solid_log_density: float = 6.0
+    background_from_misses: bool = True
+    random_background_for_hits: bool = True
     occupancy_every: int = 16
-    occupancy_start: int = 64
+    occupancy_start: int = 16
     background: tuple[float, float, float] = (0.0, 0.0, 0.0)
     holdout_every: int = 8
     field_margin: float = 0.05
@@ -109,28 +143,75 @@ def init_state(key, field_config: field_lib.FieldConfig, config: TrainConfig) ->
     return TrainState(jnp.zeros((), jnp.int32), params, make_optimizer(config).init(params))
 
 
-def _ray_samples(key, grid, batch, render_config: render.RenderConfig, randomized: bool):
+def _ray_samples(key, grid, batch, field_config, render_config: render.RenderConfig, randomized: bool):
     o, d = batch["origins"], batch["directions"]
     t_near, t_far = render.ray_box(o, d, grid.bbox_min, grid.bbox_max, render_config.near)
     if render_config.skip_empty:
-        return render.occupied_samples(key, grid, o, d, t_near, t_far, render_config, randomized)
+        return render.occupied_samples(
+            key, grid, o, d, t_near, t_far, render_config, randomized, field_config.frame.scale
+        )
     return render.stratified_samples(key, t_near, t_far, render_config.n_samples, randomized)
 
 
-def _loss(params, grid, batch, key, field_config, render_config, depth_weight):
-    samples = _ray_samples(key, grid, batch, render_config, randomized=True)
+def depth_window_loss(weights, samples: render.Samples, depth, window: float):
+    """(R,) one minus the compositing weight within ``window`` metres of ``depth`` (R,).
+
+    Sample i stands for the interval ``t_i -+ dt_i / 2``; it counts with the fraction of
+    that interval inside ``[depth - window, depth + window]``, so the loss has a gradient
+    even when no sample centre falls in the window.
+    """
+    lo = jnp.maximum(samples.t - samples.dt / 2, depth[:, None] - window)
+    hi = jnp.minimum(samples.t + samples.dt / 2, depth[:, None] + window)
+    share = jnp.clip(hi - lo, 0.0, None) / jnp.maximum(samples.dt, 1e-9)
+    return 1.0 - jnp.sum(weights * share, axis=-1)
+
+
+def _solid_loss(params, field_config, batch, key, config: TrainConfig):
+    """(R,) hinge on the log density at a random point up to ``solid_depth`` metres behind
+    each ray's known surface (just past the depth window): objects are solid."""
+    u = jax.random.uniform(jax.random.fold_in(key, 7), batch["depth"].shape)
+    t = batch["depth"] + config.depth_window + u * config.solid_depth
+    points = batch["origins"] + t[:, None] * batch["directions"]
+    _, g = field_lib.geometry(params, field_config, points)
+    return jax.nn.relu(config.solid_log_density - g[..., 0])
+
+
+def _masked_mean(values, mask):
+    return jnp.sum(jnp.where(mask, values, 0.0)) / jnp.maximum(jnp.sum(mask), 1)
+
+
+def _loss(params, grid, batch, key, field_config, render_config, config):
+    samples = _ray_samples(key, grid, batch, field_config, render_config, randomized=True)
     out = render.render_rays(
-        params, field_config, samples, batch["origins"], batch["directions"], batch["background"]
+        params, field_config, samples, batch["origins"], batch["directions"], batch["background"],
+        render_config.sample_budget,
     )
-    mse = jnp.mean((out["rgb"] - batch["rgb"]) ** 2)
+    complete = out["complete"]  # rays cut by the sample budget are left out of the loss
+    mse = _masked_mean(jnp.mean((out["rgb"] - batch["rgb"]) ** 2, axis=-1), complete)
     loss = mse
-    stats = {"mse": mse, "samples": jnp.sum(samples.valid)}
+    stats = {
+        "mse": mse,
+        "samples": jnp.sum(samples.valid),
+        "evaluated": out["evaluated"],
+        "complete": jnp.mean(complete),
+    }
     if "depth" in batch:
-        known = batch["depth"] > 0
-        err = jnp.abs(out["depth"] - batch["depth"]) * field_config.frame.scale
-        depth_l1 = jnp.sum(jnp.where(known, err, 0.0)) / jnp.maximum(jnp.sum(known), 1)
-        loss = loss + depth_weight * depth_l1
+        hit = (batch["depth"] > 0) & complete
+        l1 = jnp.abs(out["depth"] - batch["depth"]) * field_config.frame.scale
+        depth_l1 = _masked_mean(l1, hit)
+        window = depth_window_loss(out["weights"], samples, batch["depth"], config.depth_window)
+        depth_window = _masked_mean(window, hit)
+        loss = loss + config.depth_weight * depth_l1 + config.depth_window_weight * depth_window
         stats["depth_l1"] = depth_l1
+        stats["depth_window"] = depth_window
+        if config.solid_weight > 0:
+            solid = _solid_loss(params, field_config, batch, key, config)
+            loss = loss + config.solid_weight * _masked_mean(solid, hit)
+            stats["solid"] = _masked_mean(solid, hit)
+        if config.empty_weight > 0:
+            empty = _masked_mean(out["opacity"], (batch["depth"] <= 0) & complete)
+            loss = loss + config.empty_weight * empty
+            stats["empty"] = empty
     stats["loss"] = loss
     return loss, stats
 
@@ -152,9 +233,7 @@ def train_step(state: TrainState, grid, batch, key, *, field_config, render_conf
       (new state, stats dict of scalars: loss, mse, samples (evaluated, valid), ...).
     """
     grad_fn = jax.grad(_loss, has_aux=True)
-    grads, stats = grad_fn(
-        state.params, grid, batch, key, field_config, render_config, config.depth_weight
-    )
+    grads, stats = grad_fn(state.params, grid, batch, key, field_config, render_config, config)
     updates, opt_state = make_optimizer(config).update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
     return TrainState(state.step + 1, params, opt_state), stats
@@ -168,7 +247,7 @@ update_occupancy = jax.jit(
 @functools.partial(jax.jit, static_argnames=("field_config", "render_config"))
 def render_batch(params, grid, batch, *, field_config, render_config):
     """Deterministic rendering of a batch of rays: rgb (R, 3), depth (R,), opacity (R,)."""
-    samples = _ray_samples(jax.random.PRNGKey(0), grid, batch, render_config, randomized=False)
+    samples = _ray_samples(jax.random.PRNGKey(0), grid, batch, field_config, render_config, randomized=False)
     out = render.render_rays(
         params, field_config, samples, batch["origins"], batch["directions"], batch["background"]
     )
@@ -208,7 +287,7 @@ def psnr(mse: float) -> float:
 class _RayPool:
     """All training pixels as flat host arrays, and seeded batch drawing."""
 
-    def __init__(self, posed: rays.PosedImages, background, seed: int):
+    def __init__(self, posed: rays.PosedImages, background, seed: int, random_background_for_hits: bool = False):
         o, d = rays.camera_rays(posed.cameras)
         self.origins = o.reshape(-1, 3)
         self.directions = d.reshape(-1, 3)
@@ -216,6 +295,7 @@ class _RayPool:
         self.alpha = None if posed.alpha is None else posed.alpha.reshape(-1)
         self.depth = None if posed.depth is None else posed.depth.reshape(-1)
         self.background = np.float32(background)
+        self.random_hits = random_background_for_hits and self.depth is not None
         self.rng = np.random.default_rng(seed)
 
     def __len__(self):
@@ -228,6 +308,11 @@ class _RayPool:
             bg = self.rng.uniform(size=(n, 3)).astype(np.float32)
             a = self.alpha[idx, None]
             rgb = rgb * a + bg * (1.0 - a)
+        elif self.random_hits:
+            # Rays that hit a surface must be opaque: a random colour behind them makes any
+            # transparency costly. Misses (depth 0) show the known background.
+            bg = self.rng.uniform(size=(n, 3)).astype(np.float32)
+            bg[self.depth[idx] <= 0] = self.background
         else:
             bg = np.broadcast_to(self.background, (n, 3))
         out = {
@@ -258,6 +343,16 @@ def evaluate_views(params, grid, posed: rays.PosedImages, field_config, render_c
         values.append(psnr(float(np.mean((np.clip(rgb, 0, 1) - target) ** 2))))
         images.append(rgb)
     return values, images
+
+
+def scene_background(posed: rays.PosedImages, config: TrainConfig) -> tuple[float, float, float]:
+    """The fixed background colour: the misses' median colour (see `TrainConfig`), else
+    ``config.background``."""
+    if config.background_from_misses and posed.depth is not None and posed.alpha is None:
+        miss = posed.depth == 0
+        if miss.mean() >= 1e-3:
+            return tuple(float(v) for v in np.median(posed.rgb[miss], axis=0))
+    return tuple(float(v) for v in config.background)
 
 
 def default_field_config(bbox_min, bbox_max, margin: float, grid=DEFAULT_GRID) -> field_lib.FieldConfig:
@@ -377,6 +472,7 @@ def fit(
     if scene is None:
         scene = rays.read_scene(scene_dir, holdout_every=config.holdout_every)
     os.makedirs(run_dir, exist_ok=True)
+    config = dataclasses.replace(config, background=scene_background(scene.train, config))
     field_config = default_field_config(scene.bbox_min, scene.bbox_max, config.field_margin, grid_config)
     eval_render_config = eval_render_config or render_config
     cfg = {
@@ -409,11 +505,11 @@ def fit(
     key, k_init = jax.random.split(key)
     state = init_state(k_init, field_config, config)
     grid = occupancy.init_grid(occupancy_config, scene.bbox_min, scene.bbox_max)
-    pool = _RayPool(scene.train, config.background, config.seed)
+    pool = _RayPool(scene.train, config.background, config.seed, config.random_background_for_hits)
 
     bar = tqdm(range(config.steps), desc="nerf fit", disable=not progress, dynamic_ncols=True)
     start = time.perf_counter()
-    stats = {}
+    stats, samples_per_ray = {}, []
     for step in bar:
         key, k_step, k_occ = jax.random.split(key, 3)
         if step >= config.occupancy_start and step % config.occupancy_every == 0:
@@ -426,7 +522,9 @@ def fit(
         if step % 10 == 0 or step == config.steps - 1:
             mse = float(stats["mse"])
             bar.set_postfix(loss=f"{float(stats['loss']):.4f}", psnr=f"{psnr(mse):.2f}",
-                            occ=f"{float(occupancy.occupied_fraction(grid)):.3f}")
+                            occ=f"{float(occupancy.occupied_fraction(grid)):.3f}",
+                            spr=f"{float(stats['samples']) / config.batch_rays:.1f}")
+            samples_per_ray.append(float(stats["samples"]) / config.batch_rays)
         if config.checkpoint_every and (step + 1) % config.checkpoint_every == 0 and step + 1 < config.steps:
             save_checkpoint(run_dir, state, grid)
     jax.block_until_ready(state.params)
@@ -448,6 +546,9 @@ def fit(
         "train_seconds": train_seconds,
         "rays_per_second": config.steps * config.batch_rays / max(train_seconds, 1e-9),
         "occupied_fraction": float(occupancy.occupied_fraction(grid)),
+        "valid_samples_per_ray_mean": float(np.mean(samples_per_ray)) if samples_per_ray else None,
+        "valid_samples_per_ray_last": samples_per_ray[-1] if samples_per_ray else None,
+        "background": list(config.background),
         "bbox_source": scene.bbox_source,
     }
     _write_json_atomic(os.path.join(run_dir, METRICS_FILE), metrics)

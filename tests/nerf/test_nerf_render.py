@@ -54,7 +54,7 @@ def test_weights_are_nonnegative_and_sum_to_at_most_one(seed):
     valid = jnp.asarray(rng.uniform(size=(4, 16)) < 0.8)
     w = np.asarray(_weights(sigma, dt, valid))
     assert (w >= 0).all()
-    assert (w.sum(-1) <= 1 + 1e-6).all()
+    assert (w.sum(-1) <= 1 + 1e-5).all()  # sum = 1 - T_final up to float32 rounding
     assert (w[~np.asarray(valid)] == 0).all()
 
 
@@ -89,7 +89,8 @@ def test_occupied_samples_cover_exactly_the_occupied_length():
 
 def test_occupied_samples_degrade_to_stratified_when_all_occupied():
     grid = occupancy.init_grid(occupancy.OccupancyConfig(resolution=8), np.zeros(3), np.ones(3))
-    config = render.RenderConfig(n_candidates=64, n_samples=8, near=0.0)
+    # no transmittance cut: the grid's initial density would end the ray part-way
+    config = render.RenderConfig(n_candidates=64, n_samples=8, near=0.0, transmittance_min=0.0)
     o, d = jnp.array([[-1.0, 0.5, 0.5]]), jnp.array([[1.0, 0.0, 0.0]])
     t0, t1 = render.ray_box(o, d, grid.bbox_min, grid.bbox_max, 0.0)
     s = _occupied_samples(None, grid, o, d, t0, t1, config=config, randomized=False)
@@ -126,7 +127,7 @@ def _constant_density_field(log_sigma: float):
 
 def test_occupancy_update_marks_the_field_interior():
     field_config, params = _constant_density_field(math.log(50.0))
-    config = occupancy.OccupancyConfig(resolution=8, update_fraction=1.0)
+    config = occupancy.OccupancyConfig(resolution=8, update_fraction=1.0, initial_density=0.0)
     # The grid spans [0, 2]^3; the field (cube [-1, 1]^3) covers its first half on each axis.
     grid = occupancy.init_grid(config, np.zeros(3), np.full(3, 2.0))
     grid = _update(jax.random.PRNGKey(0), grid, params, field_config=field_config, config=config)
@@ -138,3 +139,78 @@ def test_occupancy_update_marks_the_field_interior():
     zero_params = {**params, "density": [params["density"][0], jnp.zeros((8, 16))]}
     updated = _update(jax.random.PRNGKey(1), grid, zero_params, field_config=field_config, config=config)
     np.testing.assert_allclose(np.asarray(updated.density)[0, 0, 0], max(50.0 * 0.95, 1.0), rtol=1e-4)
+    # `recent` follows the field at once (sigma = exp(0) = 1 inside the cube).
+    np.testing.assert_allclose(np.asarray(updated.recent)[0, 0, 0], 1.0, rtol=1e-4)
+
+
+def test_empty_cells_drop_out_after_the_grace_period():
+    field_config, params = _constant_density_field(math.log(50.0))
+    config = occupancy.OccupancyConfig(resolution=8, update_fraction=1.0, initial_density=16.0)
+    grid = occupancy.init_grid(config, np.zeros(3), np.full(3, 2.0))
+    # Empty cells (outside the field's cube) decay from 16 by 0.95 per update: they stay
+    # occupied while 16 * 0.95^n > threshold (5.9), i.e. for 19 updates.
+    n_grace = math.floor(math.log(16.0 / config.threshold) / -math.log(0.95))
+    for i in range(n_grace):
+        grid = _update(jax.random.PRNGKey(i), grid, params, field_config=field_config, config=config)
+    assert bool(grid.occupied[7, 7, 7])
+    grid = _update(jax.random.PRNGKey(99), grid, params, field_config=field_config, config=config)
+    assert not bool(grid.occupied[7, 7, 7]) and bool(grid.occupied[0, 0, 0])
+
+
+def _two_slab_grid(first_density: float, g=16):
+    """Occupied slabs 0.25 <= x < 0.3125 (one cell, stored density ``first_density``) and
+    0.625 <= x < 0.75 (density 1) over [0, 1]^3."""
+    grid = occupancy.init_grid(occupancy.OccupancyConfig(resolution=g), np.zeros(3), np.ones(3))
+    occ = np.zeros((g, g, g), bool)
+    dens = np.zeros((g, g, g), np.float32)
+    occ[4], dens[4] = True, first_density
+    occ[10:12], dens[10:12] = True, 1.0
+    return grid._replace(occupied=jnp.asarray(occ), density=jnp.asarray(dens), recent=jnp.asarray(dens))
+
+
+def _x_of_samples(grid, config):
+    o, d = jnp.array([[-1.0, 0.3, 0.4]]), jnp.array([[1.0, 0.0, 0.0]])
+    t0, t1 = render.ray_box(o, d, grid.bbox_min, grid.bbox_max, 0.0)
+    s = _occupied_samples(None, grid, o, d, t0, t1, config=config, randomized=False)
+    return (np.asarray(o[0, 0] + s.t[0]))[np.asarray(s.valid[0])]
+
+
+def test_transmittance_cut_keeps_what_one_dense_cell_cannot_hide():
+    config = render.RenderConfig(n_candidates=128, n_samples=32, near=0.0, cell_tau_cap=4.0)
+    # One very dense cell adds at most cell_tau_cap = 4 < -log(1e-4): the slab behind survives.
+    x = _x_of_samples(_two_slab_grid(1e6), config)
+    assert ((x >= 0.25) & (x < 0.3125)).sum() == 8
+    assert ((x >= 0.625) & (x < 0.75)).sum() == 16
+    # A cap above -log(1e-4) lets the dense cell cut the ray: nothing behind it is sampled.
+    strict = render.RenderConfig(n_candidates=128, n_samples=32, near=0.0, cell_tau_cap=20.0)
+    x = _x_of_samples(_two_slab_grid(1e6), strict)
+    assert ((x >= 0.25) & (x < 0.3125)).sum() > 0 and (x >= 0.3125).sum() == 0
+    # Without the cut both slabs are sampled whatever the densities.
+    off = render.RenderConfig(n_candidates=128, n_samples=32, near=0.0, transmittance_min=0.0, cell_tau_cap=20.0)
+    assert (_x_of_samples(_two_slab_grid(1e6), off) >= 0.625).sum() == 16
+
+
+def test_sample_budget_compaction_matches_full_evaluation():
+    grid_cfg = hashgrid.HashGridConfig(3, 2, 8, 4, 2.0)
+    config = field_lib.FieldConfig(grid_cfg, field_lib.FieldFrame(0.5, (0.5, 0.5, 0.5)), width=8)
+    params = field_lib.init_field(jax.random.PRNGKey(0), config)
+    params["hash"] = jax.random.normal(jax.random.PRNGKey(1), params["hash"].shape)
+    rng = np.random.default_rng(0)
+    r, k = 6, 8
+    valid = rng.uniform(size=(r, k)) < 0.5
+    t = np.sort(rng.uniform(0.1, 1.5, size=(r, k)), axis=1).astype(np.float32)
+    samples = render.Samples(jnp.asarray(t), jnp.full((r, k), 0.1), jnp.asarray(valid))
+    o = jnp.asarray(rng.uniform(-0.5, 0.5, size=(r, 3)), jnp.float32)
+    d = jnp.asarray(rng.normal(size=(r, 3)), jnp.float32)
+    d = d / jnp.linalg.norm(d, axis=1, keepdims=True)
+    run = jax.jit(render.render_rays, static_argnums=(1, 6))
+    full = run(params, config, samples, o, d, jnp.zeros(3), 0)
+    roomy = run(params, config, samples, o, d, jnp.zeros(3), k)  # budget = all slots: same path
+    tight = run(params, config, samples, o, d, jnp.zeros(3), 2)  # 12 evaluations
+    np.testing.assert_allclose(np.asarray(roomy["rgb"]), np.asarray(full["rgb"]), atol=1e-6)
+    n_valid = np.cumsum(valid.sum(1))
+    want_complete = n_valid <= 2 * r
+    np.testing.assert_array_equal(np.asarray(tight["complete"]), want_complete)
+    assert int(tight["evaluated"]) == min(valid.sum(), 2 * r)
+    np.testing.assert_allclose(np.asarray(tight["rgb"])[want_complete], np.asarray(full["rgb"])[want_complete], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(tight["depth"])[want_complete], np.asarray(full["depth"])[want_complete], atol=1e-6)

@@ -13,7 +13,7 @@ GRID = hashgrid.HashGridConfig.from_finest(
     n_levels=8, n_features=2, log2_table_size=12, base_resolution=8, finest_resolution=128
 )
 RENDER = render.RenderConfig(n_candidates=64, n_samples=16, near=0.05)
-OCCUPANCY = occupancy.OccupancyConfig(resolution=16)
+OCCUPANCY = occupancy.OccupancyConfig(resolution=16, initial_density=8.0)  # empties within the 160 steps
 CONFIG = train.TrainConfig(
     steps=160, batch_rays=512, occupancy_start=30, occupancy_every=10, checkpoint_every=80, lr_final=3e-3
 )
@@ -38,7 +38,7 @@ def test_fit_improves_held_out_psnr(fitted, toy_scene_dir):
     before, _ = train.evaluate_views(params, grid, scene.test, field_config, RENDER, CONFIG.background)
     assert metrics["eval_split"] == "test" and metrics["n_test_views"] == 2
     assert metrics["psnr_test"] > np.mean(before) + 5.0, (before, metrics["psnr_test"])
-    assert metrics["psnr_test"] > 18.0
+    assert metrics["psnr_test"] > 18.5
     assert 0.0 < metrics["occupied_fraction"] < 1.0
     with open(os.path.join(run_dir, train.METRICS_FILE)) as f:
         assert json.load(f)["psnr_test"] == pytest.approx(metrics["psnr_test"])
@@ -59,3 +59,39 @@ def test_checkpoint_restores_the_fitted_field(fitted, toy_scene_dir):
 def test_load_run_rejects_a_non_run_folder(tmp_path):
     with pytest.raises(ValueError, match="not a run folder"):
         train.load_run(str(tmp_path))
+
+
+def test_depth_window_loss_counts_interval_overlap():
+    t = np.array([[1.0, 2.0, 3.0]], np.float32)
+    samples = render.Samples(t, np.full_like(t, 0.2), np.ones_like(t, bool))
+    w = np.array([[0.0, 0.9, 0.1]], np.float32)
+    # Window 2 -+ 0.05 covers half of sample 1's interval [1.9, 2.1].
+    loss = train.depth_window_loss(w, samples, np.array([2.0], np.float32), 0.05)
+    np.testing.assert_allclose(np.asarray(loss), [1 - 0.9 * 0.5], rtol=1e-6)
+    loss = train.depth_window_loss(w, samples, np.array([2.0], np.float32), 0.5)
+    np.testing.assert_allclose(np.asarray(loss), [0.1], rtol=1e-5)
+    loss = train.depth_window_loss(w, samples, np.array([5.0], np.float32), 0.5)
+    np.testing.assert_allclose(np.asarray(loss), [1.0])
+
+
+def test_background_is_the_median_colour_of_misses(toy_scene_dir):
+    scene = rays.read_scene(toy_scene_dir)
+    posed = scene.train
+    rgb = posed.rgb.copy()
+    rgb[posed.depth == 0] = [0.2, 0.4, 0.6]
+    posed = rays.PosedImages(posed.cameras, rgb, None, posed.depth)
+    np.testing.assert_allclose(train.scene_background(posed, CONFIG), [0.2, 0.4, 0.6], atol=1e-6)
+    fixed = rays.PosedImages(posed.cameras, rgb, None, None)
+    assert train.scene_background(fixed, CONFIG) == CONFIG.background
+
+
+def test_ray_pool_backgrounds(toy_scene_dir):
+    scene = rays.read_scene(toy_scene_dir)
+    pool = train._RayPool(scene.train, (0.2, 0.4, 0.6), seed=0, random_background_for_hits=True)
+    batch = pool.batch(4096)
+    miss = batch["depth"] <= 0
+    assert miss.any() and (~miss).any()
+    np.testing.assert_allclose(batch["background"][miss], np.tile([0.2, 0.4, 0.6], (miss.sum(), 1)), atol=1e-7)
+    assert batch["background"][~miss].std(axis=0).min() > 0.2  # uniform random colours
+    again = train._RayPool(scene.train, (0.2, 0.4, 0.6), seed=0, random_background_for_hits=True).batch(4096)
+    np.testing.assert_array_equal(again["background"], batch["background"])  # seeded
