@@ -199,6 +199,10 @@ def _prepare(config, *, source, model, local_devices: int) -> _Setup:
         square_xy=augment is not None and augment["p_rot90"] > 0,
         pad_shape=tuple(dc.pad_shape) if dc.pad_shape else None, max_boxes=dc.max_boxes,
     )
+    longest = max(max(shape) for shape in train_info.shapes)
+    if dc.max_res and longest != dc.max_res:
+        log.warning("the longest grid side in %s is %d voxels, but config.data.max_res is %d (preset %s): "
+                    "check that the preset matches the data", dc.train_split, longest, dc.max_res, dc.preset)
     eval_info = None
     if config.eval.every_epochs > 0 or config.eval.at_end:
         eval_names = input_pipeline.load_split_names(dc.root, dc.split_file, dc.eval_split)

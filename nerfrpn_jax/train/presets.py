@@ -16,8 +16,9 @@ scannet     256      relu       alpha = 1 - exp(-relu(s) / 100)
 synth       64       (file)     ``nerfrpn data synth`` output, records ``alpha``
 ==========  =======  =========  ======================================================
 
-``max_res`` documents the grids' longest side (the batch shape is computed from the data);
-an empty ``density`` uses the convention recorded in each file. Where the paper and the
+``max_res`` is the grids' longest side: training warns when the data's differs (a preset that
+does not match the data; the batch shape itself is computed from the data). An empty
+``density`` uses the convention recorded in each file. Where the paper and the
 released scripts differ both values are noted and the paper's is the default (NMS IoU 0.1;
 the released scripts use 0.3).
 """
@@ -52,7 +53,7 @@ def data_config(preset: str) -> ml_collections.ConfigDict:
         train_split="train",
         eval_split="val",
         density=p["density"],  # "" = as recorded in each features file
-        max_res=p["max_res"],  # voxels on the grids' longest side (documentation; shapes come from the data)
+        max_res=p["max_res"],  # voxels on the grids' longest side (checked; batch shapes come from the data)
         pad_multiple=32,  # pad every axis to a multiple of the coarsest stride
         pad_shape=config_dict.placeholder(tuple),  # fixed (W, L, H) instead of the split's maximum
         max_boxes=0,  # box capacity per scene; 0 = the split's maximum

@@ -30,10 +30,12 @@ def tiny_overrides(root: Path, **extra) -> list[str]:
     """``--config.KEY=VALUE`` items that shrink configs/synth_fcos_tiny.py for tests."""
     items = {
         "data.root": str(root),
+        "data.max_res": 32,
         "model.backbone_kwargs.width_mult": 0.125,
         "model.backbone_kwargs.depth_mult": 0.25,
         "model.fpn_channels": 8,
         "model.head_convs": 1,
+        "model.lowering": "lax",  # fewer ops to compile than the CPU "auto" choice (conv2d)
         "train.batch_size": 2,
         "train.num_steps": 3,
         "train.log_every_steps": 1,

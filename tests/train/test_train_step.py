@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import ml_collections
 import numpy as np
@@ -72,13 +74,18 @@ def test_nonfinite_loss_leaves_the_state_unchanged(setup):
 def test_a_scene_is_augmented_by_its_global_index_not_its_slot(setup):
     _, _, arrays = setup
     kwargs = step_lib.augment_kwargs(AUGMENT)
+    augment = jax.jit(functools.partial(step_lib.augment_local_batch, kwargs=kwargs))
     key = jax.random.PRNGKey(3)
-    both = step_lib.augment_local_batch(key, arrays, kwargs)
-    alone = step_lib.augment_local_batch(key, jax.tree.map(lambda x: x[1:], arrays), kwargs)
+
+    def arrange(slots, indices):  # scenes of `arrays` in the given slots, with the given global indices
+        out = jax.tree.map(lambda x: x[np.asarray(slots)], arrays)
+        return dict(out, index=np.asarray(indices, np.int32))
+
+    base = augment(key, arrange([0, 1], [0, 1]))
+    swapped = augment(key, arrange([1, 0], [1, 0]))  # same scenes and indices, other slots
+    relabelled = augment(key, arrange([1, 0], [0, 1]))  # scene 1 now has global index 0
     for k in ("grid", "boxes", "mask"):
-        np.testing.assert_array_equal(np.asarray(both[k][1]), np.asarray(alone[k][0]))
-    moved = dict(jax.tree.map(lambda x: x[1:], arrays), index=np.array([0], np.int32))
-    other = step_lib.augment_local_batch(key, moved, kwargs)  # scene 1 at global position 0
-    assert not np.array_equal(np.asarray(other["boxes"][0]), np.asarray(both["boxes"][1])) or \
-        not np.array_equal(np.asarray(other["grid"][0]), np.asarray(both["grid"][1]))
+        np.testing.assert_array_equal(np.asarray(base[k][1]), np.asarray(swapped[k][0]))
+    assert any(not np.array_equal(np.asarray(relabelled[k][0]), np.asarray(base[k][1]))
+               for k in ("grid", "boxes"))
     assert step_lib.augment_kwargs(ml_collections.ConfigDict(dict(AUGMENT, enabled=False))) is None

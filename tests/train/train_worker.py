@@ -6,6 +6,9 @@
   python train_worker.py process --root DATA --out DIR --process-id I --num-processes N --port P
       one of N processes on 127.0.0.1 (CPU collectives), 1 local device each; writes
       DIR/process_I.npz.
+  python train_worker.py train --root DATA --out DIR [--resume] [--steps N]
+      trains the toy model in DIR (checkpoints every 2 steps, one-cycle schedule, augmentation)
+      and writes DIR/final.npz; the resume test kills it with SIGKILL and starts it again.
 
 Each .npz holds the flattened final parameters and batch-norm statistics (keys = paths) and
 ``step``.
@@ -74,17 +77,32 @@ def run_process(args) -> None:
              devices=jax.device_count(), **flat_variables(result.state))
 
 
+def run_train(args) -> None:
+    import numpy as np
+
+    from conftest import tiny_config
+    from nerfrpn_jax.train.loop import train
+    from train_toy import toy_trainable
+
+    config = tiny_config(Path(args.root), **{"train.num_steps": args.steps, "train.checkpoint_every_steps": 2,
+                                             "data.prefetch": 2})
+    result = train(config, Path(args.out), resume=args.resume, model=toy_trainable(), progress=False)
+    np.savez(Path(args.out) / "final.npz", step=result.step, **flat_variables(result.state))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
-    parser.add_argument("mode", choices=("devices", "process"))
+    parser.add_argument("mode", choices=("devices", "process", "train"))
     parser.add_argument("--root", required=True)
     parser.add_argument("--out", required=True)
     parser.add_argument("--process-id", type=int, default=0)
     parser.add_argument("--num-processes", type=int, default=1)
     parser.add_argument("--port", type=int, default=0)
+    parser.add_argument("--steps", type=int, default=10)
+    parser.add_argument("--resume", action="store_true")
     args = parser.parse_args()
     Path(args.out).mkdir(parents=True, exist_ok=True)
-    (run_devices if args.mode == "devices" else run_process)(args)
+    {"devices": run_devices, "process": run_process, "train": run_train}[args.mode](args)
 
 
 if __name__ == "__main__":
