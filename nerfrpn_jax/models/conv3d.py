@@ -97,8 +97,11 @@ def choose_lowering(
     (2-core Xeon with AMX, jax 0.10.2; results/bench_models.json) and perf-notes:
 
     * off the CPU: ``"lax"`` (cuDNN & co. beat any rewrite);
-    * ``C_out <= 16`` with a kernel bigger than 1^3: ``"tapsum"`` (the others run at a few
-      GFLOP/s there);
+    * ``C_out <= 16``, ``C_in >= 2 C_out``, stride 1 and a kernel of 2 to 27 taps: ``"tapsum"``
+      (the others run at a few GFLOP/s there). Its intermediate has ``taps * C_out`` channels:
+      for a 7^3 stem (343 taps) or few input channels it is far slower than ``"conv2d"``
+      (measured fwd + bwd, batch 2: 4 -> 8 channels 7^3 stride 2 at 64x64x32, 32.5 s against
+      0.19 s; 8 -> 8 3^3 at 16x16x8, 7.7 ms against 2.8 ms; 32 -> 1 3^3, 2.6 ms against 8.4 ms);
     * a 1^3 kernel: a plain dot, ``"im2col"`` (bf16: ``"im2col_bf16"``);
     * ``mixed_precision`` and ``C_in >= 64``: ``"im2col_bf16"`` (AMX dots, 2-3x lax);
     * ``C_in < 64``, or stride 1 and ``C_in < 256``: ``"conv2d"`` (XLA's CPU 2D conv is 2-5x
@@ -109,7 +112,9 @@ def choose_lowering(
     if backend != "cpu":
         return "lax"
     one = tuple(kernel_size) == (1, 1, 1)
-    if out_channels <= 16 and not one:
+    taps = int(np.prod(kernel_size))
+    if (out_channels <= 16 and in_channels >= 2 * out_channels and 1 < taps <= 27
+            and tuple(strides) == (1, 1, 1)):
         return "tapsum"
     if one or (mixed_precision and in_channels >= 64):
         return "im2col_bf16" if mixed_precision else "im2col"

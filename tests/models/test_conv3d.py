@@ -139,6 +139,10 @@ def test_auto_rule():
                 assert "bf16" not in choose_lowering(c, c, kernel, strides, backend="cpu")
     assert choose_lowering(256, 256, k3, one, mixed_precision=True, backend="cpu") == "im2col_bf16"
     assert choose_lowering(4, 64, (7, 7, 7), (2, 2, 2), backend="cpu") == "conv2d"
+    # tapsum's taps * C_out intermediate: never for a 7^3 stem or few input channels
+    assert choose_lowering(4, 8, (7, 7, 7), (2, 2, 2), backend="cpu") == "conv2d"
+    assert choose_lowering(8, 8, k3, one, backend="cpu") == "conv2d"
+    assert choose_lowering(32, 8, k3, (2, 2, 2), backend="cpu") == "conv2d"
     assert choose_lowering(64, 256, one, one, backend="cpu") == "im2col"
 
 
