@@ -300,6 +300,57 @@ def list_scenes(root) -> list[str]:
     return sorted(p.stem for p in d.glob("*.npz") if not p.name.startswith("."))
 
 
+def load_features(path, *, density: str | None = None, delta: float = 0.01) -> Scene:
+    """Reads and validates one features file on its own (no ground truth needed).
+
+    Args:
+      path: a ``features/<scene>.npz`` file (released layout) or any npz with the same keys.
+      density, delta: as in `load_scene`.
+
+    Returns:
+      a `Scene` named after the file stem, with rgb (W, L, H, 3), alpha (W, L, H), no boxes
+      (``boxes`` is (0, 7)), no categories and no aabb.
+
+    Raises:
+      MissingFileError: the file does not exist.
+      DatasetError: a missing key, a wrong shape, rank or channel count, a resolution
+        mismatch, NaN/inf, a density impossible for the mode, a disagreeing or missing
+        density mode; the message names the file.
+    """
+    fpath = Path(path)
+    if not fpath.is_file():
+        raise MissingFileError(f"{fpath}: features file not found")
+    try:
+        with np.load(fpath, allow_pickle=False) as data:
+            arrays = {k: data[k] for k in data.files}
+    except (ValueError, OSError, EOFError) as e:
+        raise DatasetError(f"{fpath}: cannot read features file ({e})") from e
+
+    missing = [k for k in ("rgbsigma", "bbox_min", "bbox_max") if k not in arrays]
+    if missing:
+        raise DatasetError(
+            f"{fpath}: missing key(s) {', '.join(missing)}; found {', '.join(sorted(arrays)) or 'none'}"
+        )
+    mode = _resolve_density_mode(arrays.get("density_mode"), density, fpath)
+    grid = _grid_from_rgbsigma(arrays["rgbsigma"], arrays.get("resolution"), fpath)
+    try:
+        frame = GridFrame(
+            np.asarray(arrays["bbox_min"], np.float64), np.asarray(arrays["bbox_max"], np.float64), grid.shape[:3]
+        )
+    except ValueError as e:
+        raise DatasetError(f"{fpath}: bbox_min/bbox_max: {e}") from e
+
+    _check_finite(grid, f"{fpath}: key rgbsigma")
+    rgb = _check_rgb(grid[..., :3], f"{fpath}: key rgbsigma")
+    try:
+        alpha = density_to_alpha(grid[..., 3], mode, delta=delta, source=f"{fpath}: key rgbsigma")
+    except ValueError as e:
+        raise DatasetError(str(e)) from e
+    extras = {k: v for k, v in arrays.items() if k not in RESERVED_KEYS}
+    return Scene(name=fpath.stem, rgb=rgb, alpha=alpha, boxes=np.zeros((0, BOX_DIM), np.float32),
+                 frame=frame, density_mode=mode, extras=extras)
+
+
 def load_scene(root, name: str, *, density: str | None = None, delta: float = 0.01) -> Scene:
     """Reads and validates one scene of the released layout.
 
@@ -325,52 +376,15 @@ def load_scene(root, name: str, *, density: str | None = None, delta: float = 0.
     fpath = features_path(root, name)
     if not fpath.is_file():
         raise MissingFileError(f"{fpath}: features file not found (scene {name!r})")
-    try:
-        with np.load(fpath, allow_pickle=False) as data:
-            arrays = {k: data[k] for k in data.files}
-    except (ValueError, OSError, EOFError) as e:
-        raise DatasetError(f"{fpath}: cannot read features file ({e})") from e
-
-    missing = [k for k in ("rgbsigma", "bbox_min", "bbox_max") if k not in arrays]
-    if missing:
-        raise DatasetError(
-            f"{fpath}: missing key(s) {', '.join(missing)}; found {', '.join(sorted(arrays)) or 'none'}"
-        )
-    mode = _resolve_density_mode(arrays.get("density_mode"), density, fpath)
-    grid = _grid_from_rgbsigma(arrays["rgbsigma"], arrays.get("resolution"), fpath)
-    resolution = grid.shape[:3]
-    try:
-        frame = GridFrame(
-            np.asarray(arrays["bbox_min"], np.float64), np.asarray(arrays["bbox_max"], np.float64), resolution
-        )
-    except ValueError as e:
-        raise DatasetError(f"{fpath}: bbox_min/bbox_max: {e}") from e
-
-    _check_finite(grid, f"{fpath}: key rgbsigma")
-    rgb = _check_rgb(grid[..., :3], f"{fpath}: key rgbsigma")
-    try:
-        alpha = density_to_alpha(grid[..., 3], mode, delta=delta, source=f"{fpath}: key rgbsigma")
-    except ValueError as e:
-        raise DatasetError(str(e)) from e
-
+    scene = load_features(fpath, density=density, delta=delta)
+    resolution = scene.resolution
     obb_file = obb_path(root, name)
     boxes = _check_boxes(_load_npy(obb_file, required=True), resolution, str(obb_file))
     aabb = _load_npy(aabb_path(root, name), required=False)
     if aabb is not None:
         aabb = _check_aabb(aabb, len(boxes), aabb_path(root, name))
     categories = _load_labels(labels_path(root, name), len(boxes))
-    extras = {k: v for k, v in arrays.items() if k not in RESERVED_KEYS}
-    return Scene(
-        name=name,
-        rgb=rgb,
-        alpha=alpha,
-        boxes=boxes,
-        frame=frame,
-        density_mode=mode,
-        categories=categories,
-        aabb=aabb,
-        extras=extras,
-    )
+    return dataclasses.replace(scene, name=name, boxes=boxes, categories=categories, aabb=aabb)
 
 
 def _resolve_density_mode(recorded, requested: str | None, fpath: Path) -> str:

@@ -266,38 +266,6 @@ def random_model(config, seed: int = 0) -> LoadedModel:
                        "random", 0)
 
 
-def proposals_from_outputs(detector, outputs, mask, sizes) -> dict:
-    """`detector.predict` from the network's raw outputs (the same steps, so the network
-    and the post-processing can be compiled and timed apart).
-
-    Args:
-      detector: the module. outputs: ``Detector.apply`` output (per-level dicts).
-      mask: (B, W, L, H) bool real voxels of the padded grid. sizes: (B, 3) float scene
-        extent in voxels.
-
-    Returns:
-      dict of ``boxes`` (B, K, 7), ``scores`` (B, K), ``valid`` (B, K), ``levels`` (B, K).
-    """
-    # TODO(models): call a public detector function once one takes raw outputs.
-    from nerfrpn_jax.models import anchor_head, anchors, fcos_head, fcos_targets, postprocess
-    from nerfrpn_jax.models.detector import _anchors, _level_geometry
-
-    c = detector.config
-    shapes, masks = _level_geometry(detector, outputs, mask)
-    post = dict(pre_nms_top_k=c.pre_nms_top_k, post_nms_top_k=c.post_nms_top_k, nms_iou=c.nms_iou,
-                min_size=c.min_size, score_threshold=c.score_threshold)
-    sizes = jnp.asarray(sizes, jnp.float32)
-    if c.head == "anchor":
-        all_anchors, level_sizes = _anchors(detector, shapes)
-        valid = anchor_head.flatten_valid(masks, len(anchors.anchor_ratios()))
-        logits, deltas = anchor_head.flatten_outputs(outputs)
-        return postprocess.anchor_proposals(logits, deltas, all_anchors, valid, sizes, level_sizes, **post)
-    locs, strides, _ = fcos_targets.pyramid_locations(shapes, detector.strides, c.size_ranges)
-    cls, box, ctr = fcos_head.flatten_outputs(outputs)
-    return postprocess.fcos_proposals(cls, box, ctr, locs, strides, fcos_head.flatten_valid(masks), sizes,
-                                      [math.prod(s) for s in shapes], **post)
-
-
 def level0_objectness(detector, outputs, mask) -> jax.Array:
     """(B, W_0, L_0) max over z (and anchors) of sigmoid(objectness logit) on level 0;
     0 on cells that only cover padding."""
@@ -351,6 +319,8 @@ class ModelMethod:
         self.model = model
         self.input_scale = input_scale
         self.tolerance = tolerance
+        from nerfrpn_jax.models.detector import proposals_from_outputs
+
         detector = model.detector
         self._forward = lambda variables, grid: detector.apply(variables, grid, False)
         self._post = lambda outputs, mask, sizes: (proposals_from_outputs(detector, outputs, mask, sizes),

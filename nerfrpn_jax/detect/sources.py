@@ -97,7 +97,6 @@ def load_features(path, density: str | None = None) -> GridInput:
         disagreeing density mode; the message names the file.
     """
     from nerfrpn_jax.data import layout
-    from nerfrpn_jax.data.density import density_to_alpha
 
     path = Path(path)
     if not path.is_file():
@@ -107,32 +106,8 @@ def load_features(path, density: str | None = None) -> GridInput:
         scene = layout.load_scene(where[0], where[1], density=density)
         return GridInput(scene.name, scene.grid(), scene.frame, scene.density_mode, scene.boxes, str(path))
 
-    # A file on its own: the checks of load_scene, without boxes.
-    # TODO(data): use a public layout.load_features once nerfrpn_jax.data offers one.
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            arrays = {k: data[k] for k in data.files}
-    except (ValueError, OSError, EOFError) as e:
-        raise layout.DatasetError(f"{path}: cannot read features file ({e})") from e
-    missing = [k for k in ("rgbsigma", "bbox_min", "bbox_max") if k not in arrays]
-    if missing:
-        raise layout.DatasetError(
-            f"{path}: missing key(s) {', '.join(missing)}; found {', '.join(sorted(arrays)) or 'none'}"
-        )
-    mode = layout._resolve_density_mode(arrays.get("density_mode"), density, path)
-    grid = layout._grid_from_rgbsigma(arrays["rgbsigma"], arrays.get("resolution"), path)
-    try:
-        lo, hi = np.asarray(arrays["bbox_min"], np.float64), np.asarray(arrays["bbox_max"], np.float64)
-        frame = GridFrame(lo, hi, grid.shape[:3])
-    except ValueError as e:
-        raise layout.DatasetError(f"{path}: bbox_min/bbox_max: {e}") from e
-    layout._check_finite(grid, f"{path}: key rgbsigma")
-    rgb = layout._check_rgb(grid[..., :3], f"{path}: key rgbsigma")
-    try:
-        alpha = density_to_alpha(grid[..., 3], mode, source=f"{path}: key rgbsigma")
-    except ValueError as e:
-        raise layout.DatasetError(str(e)) from e
-    return GridInput(path.stem, np.concatenate([rgb, alpha[..., None]], -1), frame, mode, None, str(path))
+    scene = layout.load_features(path, density=density)
+    return GridInput(scene.name, scene.grid(), scene.frame, scene.density_mode, None, str(path))
 
 
 def reference_grid(path) -> tuple[GridFrame, np.ndarray | None]:

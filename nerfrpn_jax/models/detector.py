@@ -247,15 +247,24 @@ def loss_fn(detector: Detector, params, state, batch, key, train: bool = True):
     return loss, ({**parts, "loss": loss}, dict(new_state))
 
 
-def predict(detector: Detector, variables, batch):
-    """Proposals for a batch (inference mode): dict of ``boxes`` (B, K, 7) voxels, ``scores``
-    (B, K), ``valid`` (B, K), ``levels`` (B, K), K = ``post_nms_top_k`` (`postprocess`)."""
+def proposals_from_outputs(detector: Detector, outputs, mask, sizes):
+    """Post-processed proposals from the network's raw outputs (`postprocess`), so the
+    network and the post-processing can be compiled and timed apart.
+
+    Args:
+      detector: the module (static). outputs: ``Detector.apply`` output (per-level dicts).
+      mask: (B, W, L, H) bool real voxels of the padded grid.
+      sizes: (B, 3) scene extent in voxels (W, L, H).
+
+    Returns:
+      dict of ``boxes`` (B, K, 7) voxels, ``scores`` (B, K), ``valid`` (B, K), ``levels``
+      (B, K), K = ``post_nms_top_k``.
+    """
     c = detector.config
-    outputs = detector.apply(variables, batch["grid"], False)
-    shapes, masks = _level_geometry(detector, outputs, batch["mask"])
+    shapes, masks = _level_geometry(detector, outputs, mask)
     post = dict(pre_nms_top_k=c.pre_nms_top_k, post_nms_top_k=c.post_nms_top_k,
                 nms_iou=c.nms_iou, min_size=c.min_size, score_threshold=c.score_threshold)
-    sizes = jnp.asarray(batch["sizes"], jnp.float32)
+    sizes = jnp.asarray(sizes, jnp.float32)
     if c.head == "anchor":
         all_anchors, level_sizes = _anchors(detector, shapes)
         valid = anchor_head.flatten_valid(masks, len(anchors.anchor_ratios()))
@@ -266,3 +275,10 @@ def predict(detector: Detector, variables, batch):
     cls, box, ctr = fcos_head.flatten_outputs(outputs)
     return postprocess.fcos_proposals(cls, box, ctr, locs, strides, fcos_head.flatten_valid(masks),
                                       sizes, [math.prod(s) for s in shapes], **post)
+
+
+def predict(detector: Detector, variables, batch):
+    """Proposals for a batch (inference mode): `proposals_from_outputs` of the network
+    applied to ``batch["grid"]`` with ``batch["mask"]`` and ``batch["sizes"]``."""
+    outputs = detector.apply(variables, batch["grid"], False)
+    return proposals_from_outputs(detector, outputs, batch["mask"], batch["sizes"])

@@ -381,3 +381,18 @@ def test_density_warning_flags_a_wrong_mode(tmp_path):
     wrong = layout.validate_dataset(tmp_path, split, density="ngp_exp", progress=False)
     assert wrong["ok"] and "looks empty" in wrong["warnings"]["r"] and "'ngp_exp'" in wrong["warnings"]["r"]
     assert layout.density_warning(np.ones((4, 4)), "relu").endswith("check the density mode")
+
+
+def test_load_features_needs_no_ground_truth(good_scene):
+    (good_scene / "obb" / "s.npy").unlink()
+    features = good_scene / "features" / "s.npz"
+    alone = layout.load_features(features)
+    assert alone.name == "s" and alone.boxes.shape == (0, 7) and alone.categories is None
+    with np.load(features) as raw:
+        np.testing.assert_array_equal(alone.rgb, raw["rgbsigma"][..., :3])
+    assert alone.frame.resolution == alone.alpha.shape
+    with pytest.raises(MissingFileError, match="none.npz: features file not found"):
+        layout.load_features(good_scene / "features" / "none.npz")
+    rewrite_features(good_scene, bbox_max=None)
+    with pytest.raises(DatasetError, match="s.npz: missing key"):
+        layout.load_features(features)
