@@ -286,6 +286,8 @@ def main(argv=None) -> int:
     parser.add_argument("--quick", action="store_true", help="small shapes, one repeat (smoke run)")
     parser.add_argument("--grid", type=int, default=None, help="model grid side (default 160; quick 64)")
     parser.add_argument("--repeats", type=int, default=None, help="timed repeats (default 3; quick 1)")
+    parser.add_argument("--train-repeats", type=int, default=None,
+                        help="timed train steps per variant after the compiling one (default 2; quick 1)")
     parser.add_argument("--sections", default="conv,model,memory", help="comma list of conv,model,memory")
     parser.add_argument("--out", default=OUT)
     args = parser.parse_args(argv)
@@ -301,7 +303,8 @@ def main(argv=None) -> int:
     if "conv" in sections:
         report["conv"] = conv_section(CONV_SHAPES_QUICK if args.quick else CONV_SHAPES, repeats)
     if "model" in sections:
-        report["model"] = model_section(grid, repeats, train_repeats=1 if args.quick else 2)
+        train_repeats = args.train_repeats if args.train_repeats is not None else (1 if args.quick else 2)
+        report["model"] = model_section(grid, repeats, train_repeats)
     if "memory" in sections:
         report["memory_grid"] = grid
         report["memory"] = memory_section(grid)

@@ -19,8 +19,14 @@ per shape, so compile time is reported apart from run time):
 
 1. ``resample``: to the training voxel scale (`nerfrpn_jax.detect.resample`), when the
    grid's longest side differs from ``data.max_res`` by more than 5 %;
-2. zero padding at the high end to a multiple of the coarsest stride (32) with a validity
-   mask (`nerfrpn_jax.data.batching.pad_batch`);
+2. zero padding at the high end with a validity mask (`nerfrpn_jax.data.batching.pad_batch`):
+   every axis to a multiple of the coarsest stride (32) and to at least the cube the model
+   was trained on (``data.max_res`` rounded up to that multiple). Training pads each batch to
+   its split's largest shape, so the network learned what the zero padding around a scene
+   looks like after a few layers (bias and normalisation make it non-zero), which differs
+   from the convolutions' own zero border. Padded to only the next multiple of 32 (a 29-voxel
+   axis to 32), the tiny synthetic model trained at 64^3 fell from 0.77 to 0.45 recall@0.5
+   on val scenes (`_pad_shape`);
 3. ``backbone_head``: ``Detector.apply`` (inference mode: batch-norm running averages);
 4. ``postprocess``: `nerfrpn_jax.models.postprocess` as in `detector.predict` (reference
    notes section 6: top-k per level, sigmoid scores, out-of-scene and tiny boxes dropped
@@ -279,12 +285,20 @@ def level0_objectness(detector, outputs, mask) -> jax.Array:
     return jnp.where(valid, jax.nn.sigmoid(logits), 0.0).max(axis=3)
 
 
-def _pad(grid, multiple: int):
-    """(W, L, H, C) -> zero-padded (1, W', L', H', C) and mask (1, W', L', H') with W', L',
-    H' multiples of ``multiple`` (host numpy, `nerfrpn_jax.data.batching.pad_batch`)."""
+def _pad_shape(shape, multiple: int, trained_max_res: int) -> tuple[int, int, int]:
+    """(W', L', H'): each axis rounded up to ``multiple`` and at least ``trained_max_res``
+    rounded up to it (module doc, step 2)."""
+    floor = -(-int(trained_max_res) // multiple) * multiple
+    return tuple(max(-(-int(n) // multiple) * multiple, floor) for n in shape)
+
+
+def _pad(grid, multiple: int, trained_max_res: int):
+    """(W, L, H, C) -> zero-padded (1, W', L', H', C) and mask (1, W', L', H') of shape
+    `_pad_shape` (host numpy, `nerfrpn_jax.data.batching.pad_batch`)."""
     from nerfrpn_jax.data.batching import pad_batch
 
-    batch = pad_batch([(np.asarray(grid, np.float32), np.zeros((0, 7), np.float32))], multiple=multiple)
+    target = _pad_shape(np.shape(grid)[:3], multiple, trained_max_res)
+    batch = pad_batch([(np.asarray(grid, np.float32), np.zeros((0, 7), np.float32))], buckets=[target])
     return batch.grid, batch.mask
 
 
@@ -369,7 +383,7 @@ class ModelMethod:
         return item, self._detect_resampled(resampled, plan, field.frame, timings)
 
     def _detect_resampled(self, grid, plan: Resampling, frame, timings: dict) -> Proposals:
-        padded, mask = _pad(grid, max(self.model.detector.strides))
+        padded, mask = _pad(grid, max(self.model.detector.strides), self.model.trained_max_res)
         config = self.model.detector.config
         outputs, timings["backbone_head"], timings["backbone_head_compile"] = _run_stage(
             ("forward", config), self._forward, self.model.variables, padded)

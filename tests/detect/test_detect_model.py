@@ -109,7 +109,7 @@ def test_postprocessing_equals_detector_predict(method):
     grid, _ = scene_grid((32, 28, 16))
     frame = GridFrame((0.0, 0.0, 0.0), (3.2, 2.8, 1.6), (32, 28, 16))
     got = method.detect(GridInput("a", grid, frame, "alpha"))
-    padded, mask = inference._pad(grid, 32)
+    padded, mask = inference._pad(grid, 32, TRAINED_MAX_RES)
     detector, variables = method.model.detector, method.model.variables
     batch = {"grid": padded, "mask": mask, "sizes": np.array([[32.0, 28.0, 16.0]], np.float32)}
     expected = jax.jit(lambda v, b: predict(detector, v, b))(variables, batch)
@@ -161,3 +161,14 @@ def test_demo_quick_runs_end_to_end_with_a_checkpoint(checkpoint, tmp_path, caps
     for folder in ("threshold_oracle", "model_nerf"):
         for name in ("proposals.json", "proposals.npz", "topdown.png", "heatmap.png"):
             assert (out / folder / name).is_file(), (folder, name)
+
+
+def test_inputs_are_padded_to_at_least_the_trained_cube():
+    # training pads every batch to its split's largest shape (the cube of max_res here):
+    # inference pads as large, never to just the next multiple of 32
+    assert inference._pad_shape((64, 38, 29), 32, 64) == (64, 64, 64)
+    assert inference._pad_shape((100, 20, 64), 32, 64) == (128, 64, 64)
+    assert inference._pad_shape((20, 20, 20), 32, 48) == (64, 64, 64)
+    grid, mask = inference._pad(np.ones((40, 30, 20, 4), np.float32), 32, 64)
+    assert grid.shape == (1, 64, 64, 64, 4) and mask.shape == (1, 64, 64, 64)
+    assert int(mask.sum()) == 40 * 30 * 20 and bool(mask[0, :40, :30, :20].all())
