@@ -83,6 +83,8 @@ def measure_training(run, scene, repeats: int, batch_rays: int) -> dict:
         out[name] = {
             "seconds_per_step": t,
             "rays_per_s": batch_rays / t,
+            # rays that entered the loss (the sample budget leaves the others out)
+            "trained_rays_per_s": batch_rays * complete / t,
             "samples_per_s": evaluated / t,
             "evaluated_samples_per_ray": evaluated / batch_rays,
             "valid_samples_per_ray": valid / batch_rays,
@@ -91,6 +93,7 @@ def measure_training(run, scene, repeats: int, batch_rays: int) -> dict:
             "min_seconds_per_step": min(times[name]),
         }
     out["speedup_rays_per_s"] = out["skip"]["rays_per_s"] / out["plain"]["rays_per_s"]
+    out["speedup_trained_rays_per_s"] = out["skip"]["trained_rays_per_s"] / out["plain"]["trained_rays_per_s"]
     return out
 
 
@@ -206,7 +209,10 @@ def main(argv=None) -> int:
         ("fit: steps / train seconds", f"{metrics['steps']} / {metrics['train_seconds']:.0f}", ""),
         ("train step rays/s: skipping", f"{t['skip']['rays_per_s']:.0f}", f"{t['skip']['samples_per_s'] / 1e6:.3f} M samples/s"),
         ("train step rays/s: plain 64 samples", f"{t['plain']['rays_per_s']:.0f}", f"{t['plain']['samples_per_s'] / 1e6:.3f} M samples/s"),
-        ("train speed-up (same run)", f"{t['speedup_rays_per_s']:.2f}x", "target >= 3x"),
+        ("train step trained rays/s: skipping / plain",
+         f"{t['skip']['trained_rays_per_s']:.0f} / {t['plain']['trained_rays_per_s']:.0f}",
+         f"rays in the loss ({t['skip']['complete_ray_fraction']:.2f} / {t['plain']['complete_ray_fraction']:.2f} of the batch)"),
+        ("train speed-up in trained rays/s (same run)", f"{t['speedup_trained_rays_per_s']:.2f}x", "target >= 3x"),
         ("render rays/s: skipping / plain", f"{r['skip']['rays_per_s']:.0f} / {r['plain']['rays_per_s']:.0f}", f"{r['speedup_rays_per_s']:.2f}x"),
         ("sample 160^3-class grid (s)", f"{sampling['seconds']:.1f}", f"{sampling['resolution']}, {sampling['n_directions']} dirs"),
         ("load average start / end", f"{load_start[0]:.1f} / {load_end[0]:.1f}", f"{os.cpu_count()} cpus"),

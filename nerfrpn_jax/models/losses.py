@@ -14,6 +14,15 @@ Counts are taken over the whole batch, as the reference concatenates its images.
 reference, the FCOS boxes are decoded about the origin in units of the level stride (both
 prediction and target), so the ``+1`` smoothing of the IoU loss acts on stride-unit volumes.
 
+Midpoint offsets under IoU-type losses. Decoding clamps the offsets ``(alpha, beta)`` to
+[-0.5, 0.5], and axis-aligned boxes (most of any indoor dataset) encode to the corner (0.5, -0.5)
+of that range: a plain clamp lets the raw outputs drift past it, where every gradient is zero
+and the yaw can never be learned again (the first shipped model predicted axis-aligned boxes
+for every rotated object that way). So the losses decode through `clip_offsets`: the clamp in
+the forward pass, the identity in the backward pass (straight-through), plus the L1 excess
+``sum(relu(|offset| - 0.5))`` added to each positive's regression term, which pulls raw outputs
+back into the range.
+
 IoU-type losses: ``"iou"`` = ``-log((I + 1) / (U + 1))`` (UnitBox with the reference's +1),
 ``"linear_iou"`` = ``1 - IoU``, ``"giou"`` = ``1 - GIoU``, ``"diou"`` = ``1 - DIoU``, all on
 rotated 3D boxes (`nerfrpn_jax.boxes`). Terms at masked-out entries are computed on harmless
@@ -36,6 +45,15 @@ ANCHOR_REG_LOSSES = ("smooth_l1",) + IOU_LOSSES
 def _safe_div(num, den):
     ok = den > 0
     return jnp.where(ok, num / jnp.where(ok, den, 1.0), 0.0)
+
+
+def clip_offsets(box):
+    """(..., 8) box outputs / deltas with the last two (the midpoint offsets) clamped to
+    [-0.5, 0.5] straight-through, and (...) their L1 excess over that range (module doc)."""
+    offsets = box[..., 6:]
+    clipped = offsets + jax.lax.stop_gradient(jnp.clip(offsets, -0.5, 0.5) - offsets)
+    excess = jnp.sum(jax.nn.relu(jnp.abs(offsets) - 0.5), axis=-1)
+    return jnp.concatenate([box[..., :6], clipped], axis=-1), excess
 
 
 def sigmoid_bce(logits, targets):
@@ -98,8 +116,9 @@ def anchor_loss(logits, deltas, anchors, targets, *, reg_loss: str = "smooth_l1"
     if reg_loss == "smooth_l1":
         per_anchor = jnp.sum(smooth_l1(s_deltas - targets["deltas"], smooth_l1_beta), axis=-1)
     else:
+        s_deltas, excess = clip_offsets(s_deltas)
         pred_boxes = box_coder.decode_deltas(s_deltas, anchors[idx])
-        per_anchor = box_iou_loss(pred_boxes, targets["gt_boxes"], reg_loss)
+        per_anchor = box_iou_loss(pred_boxes, targets["gt_boxes"], reg_loss) + excess
     box = jnp.sum(jnp.where(pos, per_anchor, 0.0)) / num_sampled
     return obj + reg_weight * box, {"objectness": obj, "box": box}
 
@@ -130,11 +149,11 @@ def fcos_loss(cls_logits, box, centerness_logits, location_valid, targets, *,
     focal = sigmoid_focal_loss(cls_logits, labels, focal_alpha, focal_gamma)
     cls = jnp.sum(jnp.where(location_valid, focal, 0.0)) / num_pos
     ctr_target = jnp.where(pos, targets["centerness"], 0.0)
-    pred_box = jnp.where(pos[..., None], box, _UNIT_BOX)
+    pred_box, excess = clip_offsets(jnp.where(pos[..., None], box, _UNIT_BOX))
     target_box = jnp.where(pos[..., None], targets["box"], _UNIT_BOX)
     origin = jnp.zeros(box.shape[:-1] + (3,), box.dtype)
     per_loc = box_iou_loss(fcos_head.decode_boxes(pred_box, origin, 1.0),
-                           fcos_head.decode_boxes(target_box, origin, 1.0), reg_loss)
+                           fcos_head.decode_boxes(target_box, origin, 1.0), reg_loss) + excess
     reg = _safe_div(jnp.sum(ctr_target * per_loc), jnp.sum(ctr_target))
     ctr_bce = sigmoid_bce(centerness_logits, ctr_target)
     ctr = jnp.sum(jnp.where(pos, ctr_bce, 0.0)) / num_pos

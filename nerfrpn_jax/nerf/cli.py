@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 import tempfile
 
 
@@ -122,9 +123,13 @@ def run_fit(args) -> int:
     if args.samples_per_ray:
         render_config = dataclasses.replace(render_config, n_samples=args.samples_per_ray)
     scene = rays.read_scene(args.data, holdout_every=config.holdout_every, with_depth=not args.no_depth)
-    metrics = train.fit(
-        args.data, args.out, config, render_config=render_config, progress=not args.quiet, scene=scene
-    )
+    try:
+        metrics = train.fit(
+            args.data, args.out, config, render_config=render_config, progress=not args.quiet, scene=scene
+        )
+    except train.NonFiniteLossError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 3
     print(json.dumps(metrics, indent=2))
     print(f"held-out PSNR {metrics['psnr_test']:.2f} dB over {len(metrics['psnr_test_views'])} "
           f"{metrics['eval_split']} views; wrote {os.path.join(args.out, train.METRICS_FILE)}")

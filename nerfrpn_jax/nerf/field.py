@@ -47,20 +47,28 @@ COLOUR_ACTIVATIONS = ("exp", "sigmoid")
 # exp() argument bound of the truncated-exp density gradient and of the exp colour.
 _TRUNC_EXP_MAX = 15.0
 _COLOUR_EXP_CLAMP = 10.0
+# Largest log density the field returns: exp(30) ~ 1e13 per field unit is opaque over any
+# step (alpha = 1 to float precision) and keeps optical depths and their sums finite in f32.
+# Without the bound a log density past ~88 overflows to inf and compositing turns it into NaN
+# (seen in training: once a sample is opaque its gradient vanishes and Adam's normalised
+# steps let the log density drift upwards without limit).
+LOG_DENSITY_MAX = 30.0
 
 Params = dict[str, Any]
 
 
 @jax.custom_jvp
 def trunc_exp(x):
-    """exp(x) whose derivative is exp(min(x, 15)) (keeps early gradients bounded)."""
-    return jnp.exp(x)
+    """exp(min(x, LOG_DENSITY_MAX)) whose derivative is exp(min(x, 15)) (bounded early
+    gradients, as instant-ngp; the derivative stays positive above the bound so a loss that
+    wants less density still pulls it down)."""
+    return jnp.exp(jnp.minimum(x, LOG_DENSITY_MAX))
 
 
 @trunc_exp.defjvp
 def _trunc_exp_jvp(primals, tangents):
     (x,), (dx,) = primals, tangents
-    return jnp.exp(x), jnp.exp(jnp.minimum(x, _TRUNC_EXP_MAX)) * dx
+    return trunc_exp(x), jnp.exp(jnp.minimum(x, _TRUNC_EXP_MAX)) * dx
 
 
 @dataclasses.dataclass(frozen=True)

@@ -162,8 +162,9 @@ def compositing_weights(sigma, dt_field, valid):
     """(R, K) weights ``T_i alpha_i`` from densities and field-unit steps."""
     tau = jnp.where(valid, sigma * dt_field, 0.0)
     alpha = -jnp.expm1(-tau)
-    transmittance = jnp.exp(-(jnp.cumsum(tau, axis=-1) - tau))
-    return transmittance * alpha
+    # Exclusive sum by shifting (not cumsum - tau, which is inf - inf = NaN for an inf tau).
+    before = jnp.concatenate([jnp.zeros_like(tau[..., :1]), jnp.cumsum(tau[..., :-1], axis=-1)], axis=-1)
+    return jnp.exp(-before) * alpha
 
 
 def composite(weights, rgb, t, background):

@@ -80,6 +80,8 @@ class TrainConfig:
       field_margin: the field's cube extends this fraction beyond the scene box.
       seed: the run's seed (init, ray batches, jitter).
       checkpoint_every: steps between checkpoints (the last step is always saved).
+      max_consecutive_nonfinite: `fit` raises `NonFiniteLossError` after this many
+        consecutive steps with a non-finite loss or gradient (each one is skipped).
     """
 
     steps: int = 1500
@@ -106,6 +108,11 @@ class TrainConfig:
     field_margin: float = 0.05
     seed: int = 0
     checkpoint_every: int = 1000
+    max_consecutive_nonfinite: int = 20
+
+
+class NonFiniteLossError(RuntimeError):
+    """Too many consecutive non-finite NeRF train steps; the fit was stopped."""
 
 
 DEFAULT_GRID = hashgrid.HashGridConfig.from_finest(
@@ -230,13 +237,20 @@ def train_step(state: TrainState, grid, batch, key, *, field_config, render_conf
       key: PRNG key for the sample jitter.
 
     Returns:
-      (new state, stats dict of scalars: loss, mse, samples (evaluated, valid), ...).
+      (new state, stats dict of scalars: loss, mse, samples (evaluated, valid), ...,
+      finite). A step whose loss or gradients are not finite changes nothing but the step
+      counter (``finite`` False); `fit` stops after ``max_consecutive_nonfinite`` of them.
     """
     grad_fn = jax.grad(_loss, has_aux=True)
     grads, stats = grad_fn(state.params, grid, batch, key, field_config, render_config, config)
     updates, opt_state = make_optimizer(config).update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
-    return TrainState(state.step + 1, params, opt_state), stats
+    finite = jnp.isfinite(stats["loss"]) & jnp.all(
+        jnp.stack([jnp.all(jnp.isfinite(g)) for g in jax.tree.leaves(grads)])
+    )
+    keep = lambda new, old: jax.tree.map(lambda n, o: jnp.where(finite, n, o), new, old)  # noqa: E731
+    stats["finite"] = finite
+    return TrainState(state.step + 1, keep(params, state.params), keep(opt_state, state.opt_state)), stats
 
 
 update_occupancy = jax.jit(
@@ -465,7 +479,12 @@ def fit(
     Returns:
       the metrics dict also written to RUN_DIR/metrics.json: psnr_test (mean over held-out
       views, dB), psnr_test_views, eval_split ("test", or "train" when nothing is held
-      out), steps, train_seconds, rays_per_second, occupied_fraction, bbox_source.
+      out), steps, train_seconds, rays_per_second (rays drawn), trained_rays_per_second
+      (rays that entered the loss), occupied_fraction, nonfinite_steps
+      (skipped updates), bbox_source.
+
+    Raises:
+      NonFiniteLossError: ``config.max_consecutive_nonfinite`` consecutive non-finite steps.
     """
     from tqdm import tqdm
 
@@ -510,6 +529,8 @@ def fit(
     bar = tqdm(range(config.steps), desc="nerf fit", disable=not progress, dynamic_ncols=True)
     start = time.perf_counter()
     stats, samples_per_ray = {}, []
+    nonfinite_steps = consecutive_nonfinite = 0
+    trained_rays = 0.0  # rays that entered the loss (within the sample budget)
     for step in bar:
         key, k_step, k_occ = jax.random.split(key, 3)
         if step >= config.occupancy_start and step % config.occupancy_every == 0:
@@ -519,13 +540,27 @@ def fit(
             state, grid, batch, k_step,
             field_config=field_config, render_config=render_config, config=config,
         )
+        trained_rays += float(stats["complete"]) * config.batch_rays
+        if bool(stats["finite"]):
+            consecutive_nonfinite = 0
+        else:
+            nonfinite_steps += 1
+            consecutive_nonfinite += 1
+            if consecutive_nonfinite >= config.max_consecutive_nonfinite:
+                raise NonFiniteLossError(
+                    f"nerf fit {scene_dir}: {consecutive_nonfinite} consecutive non-finite steps "
+                    f"(last: step {step}, loss {float(stats['loss'])}); checkpoints in "
+                    f"{os.path.join(run_dir, CHECKPOINT_DIR)} predate them. Lower TrainConfig.lr "
+                    "or raise max_consecutive_nonfinite."
+                )
         if step % 10 == 0 or step == config.steps - 1:
             mse = float(stats["mse"])
             bar.set_postfix(loss=f"{float(stats['loss']):.4f}", psnr=f"{psnr(mse):.2f}",
                             occ=f"{float(occupancy.occupied_fraction(grid)):.3f}",
                             spr=f"{float(stats['samples']) / config.batch_rays:.1f}")
             samples_per_ray.append(float(stats["samples"]) / config.batch_rays)
-        if config.checkpoint_every and (step + 1) % config.checkpoint_every == 0 and step + 1 < config.steps:
+        if (config.checkpoint_every and (step + 1) % config.checkpoint_every == 0
+                and step + 1 < config.steps and consecutive_nonfinite == 0):
             save_checkpoint(run_dir, state, grid)
     jax.block_until_ready(state.params)
     train_seconds = time.perf_counter() - start
@@ -545,9 +580,11 @@ def fit(
         "steps": config.steps,
         "train_seconds": train_seconds,
         "rays_per_second": config.steps * config.batch_rays / max(train_seconds, 1e-9),
+        "trained_rays_per_second": trained_rays / max(train_seconds, 1e-9),
         "occupied_fraction": float(occupancy.occupied_fraction(grid)),
         "valid_samples_per_ray_mean": float(np.mean(samples_per_ray)) if samples_per_ray else None,
         "valid_samples_per_ray_last": samples_per_ray[-1] if samples_per_ray else None,
+        "nonfinite_steps": nonfinite_steps,
         "background": list(config.background),
         "bbox_source": scene.bbox_source,
     }

@@ -17,7 +17,8 @@
 ``resume=True`` restores the latest checkpoint: step, parameters, batch-norm statistics,
 optimizer state (so the schedule position), the base key and the best metric so far. The
 data order and augmentation are functions of the step (input_pipeline, step), so a resumed
-run computes the same updates as an uninterrupted one.
+run computes the same updates as an uninterrupted one. ``config.train.init_from`` warm-starts a
+fresh run from another detector checkpoint (`warm_start`: fine-tuning); a resume ignores it.
 
 Non-finite steps are skipped by the train step itself; the loop logs each one with its
 scenes, and after ``config.train.max_consecutive_nonfinite`` consecutive ones raises
@@ -296,6 +297,43 @@ def train(
         checkpoints.close()
 
 
+def warm_start(state: TrainState, source: str, tx) -> TrainState:
+    """``state`` with the parameters and model state (batch-norm statistics) of the detector
+    checkpoint ``source`` (a workdir, a checkpoints/{best,latest}/<step> folder, or "shipped")
+    and a fresh optimizer state; step, key and schedule start from scratch.
+
+    Raises:
+      ValueError: the checkpoint's variables do not match the configured model (the first
+        differing name or shape is named).
+    """
+    from nerfrpn_jax.detect.inference import load_model
+
+    loaded = load_model(None if source == "shipped" else source)
+    params = loaded.variables["params"]
+    model_state = {k: v for k, v in loaded.variables.items() if k != "params"}
+    for name, new, old in (("params", params, state.params), ("model_state", model_state, state.model_state)):
+        got = jax.tree_util.tree_flatten_with_path(new)[0]
+        want = jax.tree_util.tree_flatten_with_path(old)[0]
+        got_shapes = {jax.tree_util.keystr(p): np.shape(a) for p, a in got}
+        for path, leaf in want:
+            key = jax.tree_util.keystr(path)
+            if got_shapes.get(key) != np.shape(leaf):
+                found = "missing" if key not in got_shapes else f"shape {got_shapes[key]}"
+                raise ValueError(
+                    f"train.init_from={source}: {name}{key} is {found} in {loaded.path}, the "
+                    f"configured model has shape {np.shape(leaf)}"
+                )
+        if len(got) != len(want):
+            raise ValueError(f"train.init_from={source}: {len(got)} {name} arrays, the model has {len(want)}")
+    params = jax.tree.map(np.asarray, params)
+    log.info("warm start from %s (%s checkpoint, step %d)", loaded.path, loaded.kind, loaded.step)
+    return state.replace(
+        params=params,
+        model_state=jax.tree.map(np.asarray, model_state),
+        opt_state=tx.init(params),
+    )
+
+
 class _Run:
     """One call of `train`: the replicated state and the loop around the pmapped steps."""
 
@@ -328,7 +366,9 @@ class _Run:
             return state
         if resume:
             log.info("no checkpoint in %s: starting from scratch", self.workdir)
-        return create_train_state(s.model, s.tx, s.example, seed)
+        state = create_train_state(s.model, s.tx, s.example, seed)
+        source = self.config.train.get("init_from", "")
+        return warm_start(state, source, s.tx) if source else state
 
     def _write_config(self, resume: bool) -> None:
         path = self.workdir / "config.json"

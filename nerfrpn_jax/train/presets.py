@@ -150,6 +150,9 @@ def paper_config(head: str, backbone: str, preset: str = "front3d") -> ml_collec
         checkpoint_every_steps=200,
         keep_checkpoints=2,
         max_consecutive_nonfinite=5,  # stop the run after this many skipped steps in a row
+        # warm start: parameters and batch-norm statistics of a detector checkpoint (a workdir,
+        # a checkpoints/{best,latest}/<step> folder, or "shipped"); fresh optimizer, step 0
+        init_from="",
     ))
 
     c.eval = ml_collections.ConfigDict(dict(

@@ -226,6 +226,30 @@ def test_fcos_loss_values():
     assert float(parts["box"]) == pytest.approx(0.0, abs=1e-4)
 
 
+def test_clip_offsets_is_a_straight_through_clamp_with_an_excess_penalty():
+    box = jnp.array([[1.0, 2, 3, 4, 5, 6, -1.4, 1.5], [1.0, 2, 3, 4, 5, 6, 0.2, -0.5]])
+    clipped, excess = losses.clip_offsets(box)
+    np.testing.assert_allclose(np.asarray(clipped[:, 6:]), [[-0.5, 0.5], [0.2, -0.5]])
+    np.testing.assert_allclose(np.asarray(clipped[:, :6]), np.asarray(box[:, :6]))
+    np.testing.assert_allclose(np.asarray(excess), [0.9 + 1.0, 0.0], atol=1e-6)
+    grad = jax.grad(lambda b: jnp.sum(losses.clip_offsets(b)[0] * jnp.arange(8.0)))(box)
+    np.testing.assert_allclose(np.asarray(grad), np.broadcast_to(np.arange(8.0), (2, 8)))
+
+
+def test_fcos_offsets_past_the_clamp_still_learn_the_yaw():
+    # Raw offsets far outside [-0.5, 0.5] (where a plain clamp has zero gradient): descent on
+    # the loss must move them back towards the range at the positives of rotated boxes.
+    rng = np.random.default_rng(4)
+    gt, mask = _fcos_gt()
+    cls, box, ctr = _fcos_outputs(rng)
+    box = box.at[..., 6].set(-1.4).at[..., 7].set(1.5)
+    (_, (_, targets)), grads = _fcos_vg((cls, box, ctr), _cells(), gt, mask)
+    pos = np.asarray(targets["labels"])
+    g = np.asarray(grads[1])[pos][:, 6:]
+    assert pos.sum() > 5
+    assert np.all(g[:, 0] < 0) and np.all(g[:, 1] > 0), g  # increase alpha, decrease beta
+
+
 @pytest.mark.parametrize("case", ["padded_voxels", "no_gt"])
 def test_fcos_loss_gradients_finite(case):
     rng = np.random.default_rng(3)

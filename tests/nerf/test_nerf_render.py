@@ -45,6 +45,24 @@ def test_composite_of_two_layers_and_background():
     np.testing.assert_allclose(float(acc[0]), 1.0 - 0.5 * math.exp(-50), atol=1e-6)
 
 
+def test_an_infinite_density_gives_finite_weights_and_gradients():
+    # inf optical depth in the middle sample: it takes all remaining weight, nothing is NaN
+    # (cumsum - tau would give inf - inf there).
+    sigma = jnp.array([[0.5, jnp.inf, 2.0]])
+    w = render.compositing_weights(sigma, jnp.ones((1, 3)), jnp.ones((1, 3), bool))
+    np.testing.assert_allclose(np.asarray(w[0]), [1 - math.exp(-0.5), math.exp(-0.5), 0.0], rtol=1e-6)
+
+
+def test_field_log_density_is_bounded_and_keeps_a_gradient():
+    x = jnp.array([0.0, 20.0, 100.0, 1000.0])
+    sigma = field_lib.trunc_exp(x)
+    assert np.all(np.isfinite(np.asarray(sigma)))
+    np.testing.assert_allclose(float(sigma[2]), math.exp(field_lib.LOG_DENSITY_MAX), rtol=1e-5)
+    np.testing.assert_allclose(float(sigma[1]), math.exp(20.0), rtol=1e-5)
+    grad = jax.grad(lambda v: jnp.sum(field_lib.trunc_exp(v)))(x)
+    np.testing.assert_allclose(np.asarray(grad), [1.0] + [math.exp(15.0)] * 3, rtol=1e-5)
+
+
 @settings(max_examples=30, deadline=None)
 @given(st.integers(0, 2**31 - 1))
 def test_weights_are_nonnegative_and_sum_to_at_most_one(seed):

@@ -95,3 +95,37 @@ def test_ray_pool_backgrounds(toy_scene_dir):
     assert batch["background"][~miss].std(axis=0).min() > 0.2  # uniform random colours
     again = train._RayPool(scene.train, (0.2, 0.4, 0.6), seed=0, random_background_for_hits=True).batch(4096)
     np.testing.assert_array_equal(again["background"], batch["background"])  # seeded
+
+
+def test_a_non_finite_step_changes_nothing_but_the_step(toy_scene_dir):
+    scene = rays.read_scene(toy_scene_dir, holdout_every=CONFIG.holdout_every)
+    field_config = train.default_field_config(scene.bbox_min, scene.bbox_max, CONFIG.field_margin, GRID)
+    state = train.init_state(jax.random.PRNGKey(0), field_config, CONFIG)
+    grid = occupancy.init_grid(OCCUPANCY, scene.bbox_min, scene.bbox_max)
+    batch = train._RayPool(scene.train, CONFIG.background, 0).batch(256)
+    kwargs = dict(field_config=field_config, render_config=RENDER, config=CONFIG)
+    good, stats = train.train_step(
+        jax.tree.map(np.array, state), grid, batch, jax.random.PRNGKey(1), **kwargs
+    )
+    assert bool(stats["finite"])
+    assert not np.allclose(np.asarray(good.params["hash"]), np.asarray(state.params["hash"]))
+    poisoned = dict(batch, rgb=np.full_like(batch["rgb"], np.nan))
+    before = jax.tree.map(np.array, state)
+    after, stats = train.train_step(
+        jax.tree.map(np.array, state), grid, poisoned, jax.random.PRNGKey(1), **kwargs
+    )
+    assert not bool(stats["finite"])
+    assert int(after.step) == int(before.step) + 1
+    for new, old in zip(jax.tree.leaves((after.params, after.opt_state)), jax.tree.leaves((before.params, before.opt_state))):
+        np.testing.assert_array_equal(np.asarray(new), np.asarray(old))
+
+
+def test_fit_stops_after_consecutive_non_finite_steps(toy_scene_dir, tmp_path):
+    config = train.TrainConfig(
+        steps=40, batch_rays=256, lr=float("nan"), max_consecutive_nonfinite=5, checkpoint_every=0
+    )
+    with pytest.raises(train.NonFiniteLossError, match="5 consecutive non-finite steps"):
+        train.fit(
+            toy_scene_dir, str(tmp_path / "run"), config, grid_config=GRID, render_config=RENDER,
+            occupancy_config=OCCUPANCY, progress=False,
+        )
