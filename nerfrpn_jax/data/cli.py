@@ -1,7 +1,8 @@
-"""`nerfrpn data ...`: make the synthetic dataset, validate a dataset on disk.
+"""`nerfrpn data ...`: make the synthetic dataset, validate a dataset on disk, merge datasets.
 
   nerfrpn data synth --out OUT --num-scenes N --seed S --max-res R [--images] [--preview] [--corrupt SPEC]
   nerfrpn data validate --root DIR --split-file F [--density MODE]
+  nerfrpn data merge --out OUT --source DIR[,prefix=P][,split=S][,repeat=K] [--source ...] [--copy]
 
 Heavy imports (numpy, jax, trimesh) happen inside the run functions.
 """
@@ -81,6 +82,24 @@ def register(subparsers) -> None:
     validate.add_argument("--quiet", action="store_true", help="no progress bar")
     validate.set_defaults(func=run_validate)
 
+    merge = sub.add_parser(
+        "merge",
+        help="merge datasets into one root with one split file",
+        description=(
+            "Link (or copy) the scenes of several datasets in the released layout into OUT under "
+            "prefixed names and write OUT/merged_split.npz; a source's repeat=K lists its train "
+            "scenes K times (oversampling)."
+        ),
+    )
+    merge.add_argument("--out", required=True, help="output directory (new or empty)")
+    merge.add_argument(
+        "--source", action="append", required=True, metavar="DIR[,key=value...]",
+        help="a dataset; keys: prefix=P (name prefix), split_file=F, split=train|val|test (all its "
+             "scenes go there, no split file needed), repeat=K (train scenes listed K times)",
+    )
+    merge.add_argument("--copy", action="store_true", help="copy files instead of symbolic links")
+    merge.set_defaults(func=run_merge)
+
 
 def run_synth(args: argparse.Namespace) -> int:
     from nerfrpn_jax.data.synth.corruption import parse_corruption
@@ -141,4 +160,19 @@ def run_validate(args: argparse.Namespace) -> int:
             print(f"error: {p}", file=sys.stderr)
         return 1
     print("ok")
+    return 0
+
+
+def run_merge(args: argparse.Namespace) -> int:
+    from nerfrpn_jax.data.layout import DatasetError
+    from nerfrpn_jax.data.merge import merge_datasets, parse_source
+
+    try:
+        summary = merge_datasets(args.out, [parse_source(s) for s in args.source], copy=args.copy)
+    except (DatasetError, ValueError) as e:
+        print(f"nerfrpn data merge: {e}", file=sys.stderr)
+        return 1
+    for source in summary["sources"]:
+        print(f"{source['root']}: {source['scenes']} (train x{source['repeat']})")
+    print(f"wrote {summary['split_file']}: scenes per split {summary['scenes']}")
     return 0

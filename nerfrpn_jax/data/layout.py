@@ -41,6 +41,7 @@ from nerfrpn_jax.data.density import DENSITY_MODES, check_density_mode, density_
 FEATURES_DIR, OBB_DIR, AABB_DIR, LABELS_DIR = "features", "obb", "aabb", "labels"
 SPLITS = ("train", "val", "test")
 SPLIT_KEYS = tuple(f"{s}_scenes" for s in SPLITS)
+SPLIT_SUFFIX = "_split.npz"
 RESERVED_KEYS = ("rgbsigma", "resolution", "bbox_min", "bbox_max", "density_mode")
 
 # Box centres may sit this far (voxels) outside [0, res] before they count as outside
@@ -113,7 +114,8 @@ def labels_path(root, name: str) -> Path:
     return Path(root) / LABELS_DIR / f"{name}.json"
 
 
-def _check_name(name: str) -> str:
+def check_scene_name(name: str) -> str:
+    """``name`` if it is a plain file stem (no directory part), else ValueError."""
     if not isinstance(name, str) or not name or name != Path(name).name or name in (".", ".."):
         raise ValueError(f"scene name must be a plain file stem, found {name!r}")
     return name
@@ -194,7 +196,7 @@ def save_scene(
         the mode, boxes outside the grid, categories of the wrong length, reserved keys
         in ``extra``).
     """
-    _check_name(name)
+    check_scene_name(name)
     check_density_mode(density)
     where = f"save_scene({name!r})"
     grid = np.asarray(rgbsigma)
@@ -251,6 +253,32 @@ def save_split(path, train: Sequence[str], val: Sequence[str], test: Sequence[st
 
 
 # ------------------------------------------------------------------------------ read
+
+
+def resolve_split_file(root, split_file: str = "") -> Path:
+    """The split file: ``split_file`` if given (relative paths are taken under ``root`` when
+    they do not exist as given), else the only ``*_split.npz`` directly in ``root``.
+
+    Raises:
+      MissingFileError: no such file, or no / several candidates in ``root``.
+    """
+    root = Path(root)
+    if split_file:
+        path = Path(split_file)
+        if not path.is_file() and not path.is_absolute() and (root / path).is_file():
+            path = root / path
+        if not path.is_file():
+            raise MissingFileError(f"split file {split_file} not found (also looked under {root})")
+        return path
+    if not root.is_dir():
+        raise MissingFileError(f"dataset root {root} not found")
+    candidates = sorted(root.glob(f"*{SPLIT_SUFFIX}"))
+    if len(candidates) != 1:
+        found = ", ".join(p.name for p in candidates) or "none"
+        raise MissingFileError(
+            f"{root}: expected exactly one *{SPLIT_SUFFIX} (found {found}); name one (--config.data.split_file, --split-file)"
+        )
+    return candidates[0]
 
 
 def load_split(path, *, allow_pickle: bool = False) -> dict[str, list[str]]:
@@ -372,7 +400,7 @@ def load_scene(root, name: str, *, density: str | None = None, delta: float = 0.
         density mode, malformed boxes (shape, negative sizes, centres outside the grid),
         or aabb/labels files inconsistent with the boxes; the message names the file.
     """
-    _check_name(name)
+    check_scene_name(name)
     fpath = features_path(root, name)
     if not fpath.is_file():
         raise MissingFileError(f"{fpath}: features file not found (scene {name!r})")

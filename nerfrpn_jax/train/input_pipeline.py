@@ -44,9 +44,8 @@ from nerfrpn_jax.data.layout import (
     load_scene,
     load_split,
     obb_path,
+    resolve_split_file,
 )
-
-SPLIT_SUFFIX = "_split.npz"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,32 +58,6 @@ class HostBatch:
 
     def flat_names(self) -> list[str]:
         return [n for device in self.names for n in device if n]
-
-
-def resolve_split_file(root, split_file: str = "") -> Path:
-    """The split file: ``split_file`` if given (relative paths are taken under ``root`` when
-    they do not exist as given), else the only ``*_split.npz`` directly in ``root``.
-
-    Raises:
-      MissingFileError: no such file, or no / several candidates in ``root``.
-    """
-    root = Path(root)
-    if split_file:
-        path = Path(split_file)
-        if not path.is_file() and not path.is_absolute() and (root / path).is_file():
-            path = root / path
-        if not path.is_file():
-            raise MissingFileError(f"split file {split_file} not found (also looked under {root})")
-        return path
-    if not root.is_dir():
-        raise MissingFileError(f"dataset root {root} not found (set --config.data.root)")
-    candidates = sorted(root.glob(f"*{SPLIT_SUFFIX}"))
-    if len(candidates) != 1:
-        found = ", ".join(p.name for p in candidates) or "none"
-        raise MissingFileError(
-            f"{root}: expected exactly one *{SPLIT_SUFFIX} (found {found}); set --config.data.split_file"
-        )
-    return candidates[0]
 
 
 def _npz_member_shape(path: Path, key: str) -> tuple[int, ...] | None:
