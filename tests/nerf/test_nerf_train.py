@@ -129,3 +129,10 @@ def test_fit_stops_after_consecutive_non_finite_steps(toy_scene_dir, tmp_path):
             toy_scene_dir, str(tmp_path / "run"), config, grid_config=GRID, render_config=RENDER,
             occupancy_config=OCCUPANCY, progress=False,
         )
+
+
+@pytest.mark.parametrize("side, finest", [(24, 256), (128, 256), (200, 512), (300, 1024), (800, 2048), (4000, 2048)])
+def test_default_grid_matches_the_finest_level_to_the_images(side, finest):
+    grid = train.default_grid(side)
+    assert grid.n_levels == 16 and grid.log2_table_size == 16 and grid.base_resolution == 16
+    assert grid.per_level_scale == pytest.approx((finest / 16) ** (1 / 15))
