@@ -11,10 +11,11 @@ Steps (all on the CPU, in this process):
    RUN/features/<scene>.npz --bbox-from OUT/features/<scene>.npz``; occupancy IoU of
    alpha > 0.5 against the oracle's alpha > 0.5.
 4. With the fitted field and its occupancy grid, time (interleaved, median of repeats after
-   warm-up) a train step and a render pass with skipping (the defaults: up to 32 samples
-   per ray in occupied, visible space, 16 per ray on average evaluated in training) and
-   with plain stratified sampling (64 samples per ray, no skipping, no compaction) on the
-   same ray batches; and the sampling of a 160^3-class grid.
+   warm-up) a train step and a render pass with skipping (the defaults: 16 samples per ray
+   in occupied, visible space in training, 32 in rendering) and with plain stratified
+   sampling (64 samples per ray, no skipping) on the same ray batches; and the sampling of a
+   160^3-class grid. Rays per second count every ray of a batch; "trained" rays per second
+   only those that entered the loss (all, unless a sample budget is configured).
 
 Writes a table to stdout and experiments/results/bench_nerf.json. Timings on a shared
 machine are noisy: the load average at the start and end is recorded with them.
@@ -57,7 +58,7 @@ def measure_training(run, scene, repeats: int, batch_rays: int) -> dict:
     pool = train._RayPool(scene.train, run.train_config.background, 1, run.train_config.random_background_for_hits)
     batches = [pool.batch(batch_rays) for _ in range(repeats + 1)]
     out = {}
-    configs = {"skip": run.render_config, "plain": PLAIN}
+    configs = {"skip": run.train_render_config, "plain": PLAIN}
     states = {}
     for name, rc in configs.items():
         opt_state = train.make_optimizer(run.train_config).init(run.params)
@@ -190,7 +191,8 @@ def main(argv=None) -> int:
         "training": training,
         "rendering": rendering,
         "sampling_160": sampling,
-        "settings": {"train": dataclasses.asdict(run.train_config), "render": dataclasses.asdict(run.render_config),
+        "settings": {"train": dataclasses.asdict(run.train_config), "train_render": dataclasses.asdict(run.train_render_config),
+                     "render": dataclasses.asdict(run.render_config),
                      "plain_baseline": dataclasses.asdict(PLAIN), "field_grid": dataclasses.asdict(run.field_config.grid),
                      "width": run.field_config.width},
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": sys.version.split()[0],

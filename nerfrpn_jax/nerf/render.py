@@ -70,7 +70,7 @@ class RenderConfig:
     skip_empty: bool = True
     transmittance_min: float = 1e-4
     cell_tau_cap: float = 1.0
-    sample_budget: int = 16
+    sample_budget: int = 0
 
 
 class Samples(NamedTuple):
