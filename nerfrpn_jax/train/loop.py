@@ -297,10 +297,11 @@ def train(
         checkpoints.close()
 
 
-def warm_start(state: TrainState, source: str, tx) -> TrainState:
+def warm_start(state: TrainState, source: str, tx) -> tuple[TrainState, str]:
     """``state`` with the parameters and model state (batch-norm statistics) of the detector
     checkpoint ``source`` (a workdir, a checkpoints/{best,latest}/<step> folder, or "shipped")
-    and a fresh optimizer state; step, key and schedule start from scratch.
+    and a fresh optimizer state (step, key and schedule start from scratch), and a note naming
+    the checkpoint for the log.
 
     Raises:
       ValueError: the checkpoint's variables do not match the configured model (the first
@@ -326,12 +327,9 @@ def warm_start(state: TrainState, source: str, tx) -> TrainState:
         if len(got) != len(want):
             raise ValueError(f"train.init_from={source}: {len(got)} {name} arrays, the model has {len(want)}")
     params = jax.tree.map(np.asarray, params)
-    log.info("warm start from %s (%s checkpoint, step %d)", loaded.path, loaded.kind, loaded.step)
-    return state.replace(
-        params=params,
-        model_state=jax.tree.map(np.asarray, model_state),
-        opt_state=tx.init(params),
-    )
+    state = state.replace(params=params, model_state=jax.tree.map(np.asarray, model_state),
+                          opt_state=tx.init(params))
+    return state, f"warm start from {loaded.path} ({loaded.kind} checkpoint, step {loaded.step})"
 
 
 class _Run:
@@ -343,6 +341,7 @@ class _Run:
         self.best_value, self.best_step = None, None
         self.evaluations: list = []
         self.consecutive_bad = 0
+        self.start_note = ""
         state = self._initial_state(resume)
         self._write_config(resume)
         self.start = int(state.step)
@@ -368,7 +367,10 @@ class _Run:
             log.info("no checkpoint in %s: starting from scratch", self.workdir)
         state = create_train_state(s.model, s.tx, s.example, seed)
         source = self.config.train.get("init_from", "")
-        return warm_start(state, source, s.tx) if source else state
+        if source:
+            state, note = warm_start(state, source, s.tx)
+            self.start_note = f", {note}"
+        return state
 
     def _write_config(self, resume: bool) -> None:
         path = self.workdir / "config.json"
@@ -393,7 +395,7 @@ class _Run:
             "global batch %d on %d process(es) x %d device(s)%s",
             s.model.description or "model", len(s.train_info), s.train_info.pad_shape, s.train_info.max_boxes,
             s.batches.steps_per_epoch, self.start, s.num_steps, tc.batch_size, jax.process_count(),
-            self.local_devices, f", resumed from step {self.start}" if self.start else "",
+            self.local_devices, f", resumed from step {self.start}" if self.start else self.start_note,
         )
         bar = tqdm(total=s.num_steps, initial=self.start, disable=not (progress and self.is_main),
                    dynamic_ncols=True, desc="train", unit="step")

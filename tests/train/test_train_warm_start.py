@@ -24,7 +24,8 @@ def test_warm_start_takes_the_shipped_variables_and_a_fresh_optimizer():
     shipped = inference.load_model()
     tx = optax.adam(1e-3)
     state = _random_state(shipped.config, tx)
-    warm = warm_start(state, "shipped", tx)
+    warm, note = warm_start(state, "shipped", tx)
+    assert note.startswith("warm start from ") and "best checkpoint" in note
     want = shipped.variables
     for got, ref in zip(jax.tree.leaves(warm.params), jax.tree.leaves(want["params"])):
         np.testing.assert_array_equal(np.asarray(got), np.asarray(ref))
