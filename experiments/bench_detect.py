@@ -35,6 +35,8 @@ import time
 
 import numpy as np
 
+from nerfrpn_jax import files
+
 CASES = ("sampling_64", "threshold_64", "cpu_model_64", "sampling_160", "threshold_160", "cpu_model_160",
          "paper_vgg19_fcos_160")
 QUICK_CASES = ("sampling_32", "threshold_32", "cpu_model_32")
@@ -203,11 +205,7 @@ def main(argv=None) -> int:
         "results": results,
         "table": table,
     }
-    os.makedirs(os.path.dirname(out), exist_ok=True)
-    tmp = out + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(record, f, indent=1)
-    os.replace(tmp, out)
+    files.write_json(out, record)
     print(f"\nwrote {out}")
     return 0
 

@@ -12,7 +12,6 @@ shapely loop; for long runs it stops after a time budget and extrapolates, as th
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import time
@@ -22,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 import shapely
 
+from nerfrpn_jax import files
 from nerfrpn_jax.boxes import box_corners_bev, nms_3d, rotated_iou_3d
 
 SCENE = 160.0
@@ -144,10 +144,7 @@ def main():
     os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
     payload = dict(device=jax.default_backend(), cpu_count=os.cpu_count(), jax=jax.__version__,
                    quick=args.quick, rows=rows)
-    tmp = args.out + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(payload, f, indent=2)
-    os.replace(tmp, args.out)
+    files.write_json(args.out, payload)
     print(f"wrote {args.out}")
 
 

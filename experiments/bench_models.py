@@ -25,7 +25,6 @@ shape (grid 64, small convs) for a smoke run of a few minutes.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import statistics
@@ -39,6 +38,7 @@ import numpy as np
 from jax import lax
 from tqdm import tqdm
 
+from nerfrpn_jax import files
 from nerfrpn_jax.models.backbones import FeatureExtractor
 from nerfrpn_jax.models.conv3d import Conv3D, choose_lowering, conv3d
 
@@ -311,11 +311,7 @@ def main(argv=None) -> int:
     report["matmul_gflops"]["end"] = matmul_peaks(2048 if args.quick else 4096, repeats)
     report["load_average_end"] = os.getloadavg()
     _print_tables(report)
-    os.makedirs(os.path.dirname(args.out), exist_ok=True)
-    tmp = args.out + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(report, f, indent=1)
-    os.replace(tmp, args.out)
+    files.write_json(args.out, report)
     print(f"\nwrote {args.out}")
     return 0
 

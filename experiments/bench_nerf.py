@@ -36,6 +36,7 @@ import time
 import jax
 import numpy as np
 
+from nerfrpn_jax import files
 from nerfrpn_jax import cli
 from nerfrpn_jax.data import layout
 from nerfrpn_jax.nerf import rays, render, sampler, train
@@ -198,11 +199,7 @@ def main(argv=None) -> int:
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": sys.version.split()[0],
                     "jax": jax.__version__, "loadavg_start": load_start, "loadavg_end": load_end},
     }
-    os.makedirs(os.path.dirname(args.out), exist_ok=True)
-    tmp = args.out + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(result, f, indent=2)
-    os.replace(tmp, args.out)
+    files.write_json(args.out, result)
 
     t, r = training, rendering
     rows = [

@@ -19,7 +19,6 @@ The machine is shared: figures from different runs can differ by 2x; compare wit
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import tempfile
@@ -27,6 +26,7 @@ import time
 
 import numpy as np
 
+from nerfrpn_jax import files
 from nerfrpn_jax.data.synth.cameras import Intrinsics, trajectory, world_rays
 from nerfrpn_jax.data.synth.occupancy import rasterize
 from nerfrpn_jax.data.synth.primitives import BOX
@@ -176,11 +176,7 @@ def main() -> None:
     for name, value, note in rows:
         value = f"{value:.3f}" if isinstance(value, float) else value
         print(f"| {name} | {value} | {note} |")
-    os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
-    tmp = f"{args.out}.tmp"
-    with open(tmp, "w") as f:
-        json.dump(results, f, indent=1)
-    os.replace(tmp, args.out)
+    files.write_json(args.out, results)
     print(f"wrote {args.out}")
 
 

@@ -30,6 +30,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from nerfrpn_jax import files
+
 REPO = Path(__file__).resolve().parents[1]
 CASES = {
     "cpu_1dev": dict(config="configs/synth_fcos_tiny.py", data="synth64", devices=1, batch=2, remat=False),
@@ -179,10 +181,7 @@ def main() -> None:
         "cases": rows, "ratios": notes, "table": table,
     }
     out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp_path = out.with_suffix(".json.tmp")
-    tmp_path.write_text(json.dumps(payload, indent=1) + "\n")
-    os.replace(tmp_path, out)
+    files.write_json(out, payload)
     print(f"wrote {out}")
 
 

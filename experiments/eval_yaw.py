@@ -12,13 +12,13 @@ Without --checkpoint the shipped model is evaluated.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import sys
 
 import numpy as np
 
+from nerfrpn_jax import files
 from nerfrpn_jax.boxes import rotated_iou_3d
 from nerfrpn_jax.data import layout
 from nerfrpn_jax.detect import inference
@@ -76,10 +76,7 @@ def main(argv=None) -> int:
     summary = summarize(np.concatenate(rows))
     result = {"data_root": args.data_root, "split": args.split, "checkpoint": args.checkpoint or "shipped",
               "rotated_threshold_deg": ROTATED_DEG, "top_k": TOP_K, **summary}
-    os.makedirs(os.path.dirname(args.out), exist_ok=True)
-    with open(args.out + ".tmp", "w") as f:
-        json.dump(result, f, indent=2)
-    os.replace(args.out + ".tmp", args.out)
+    files.write_json(args.out, result)
     print(f"{'boxes':<14} | {'n':>4} | {'median yaw err':>14} | {'mean IoU':>8} | {'IoU >= 0.5':>10}")
     for name in ("axis_aligned", "rotated"):
         s = summary[name]

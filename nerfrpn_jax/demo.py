@@ -120,7 +120,7 @@ def run(args: argparse.Namespace) -> int:
     from nerfrpn_jax.detect.baseline import ThresholdMethod
     from nerfrpn_jax.detect.cli import write_outputs
     from nerfrpn_jax.detect.inference import CheckpointError, ModelMethod, ShippedModelMissing, load_model
-    from nerfrpn_jax.detect.proposals import write_json_atomic
+    from nerfrpn_jax import files
     from nerfrpn_jax.nerf import train as nerf_train
 
     config = _config(args)
@@ -224,7 +224,7 @@ def run(args: argparse.Namespace) -> int:
                  for k in ("psnr_test", "eval_split", "steps", "train_seconds", "rays_per_second")},
         "total_seconds": round(time.perf_counter() - stages.start, 1),
     }
-    write_json_atomic(out / "demo_summary.json", summary)
+    files.write_json(out / "demo_summary.json", summary)
     tmp = out / ".demo_summary.txt.tmp"
     tmp.write_text(table + "\n")
     tmp.replace(out / "demo_summary.txt")

@@ -24,17 +24,15 @@ Every problem raises `DatasetError` (a ValueError) naming the file and key.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
-import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from nerfrpn_jax import files
 from nerfrpn_jax.boxes import AABB_DIM, BOX_DIM, GridFrame, axis_aligned_hull, validate_boxes
 from nerfrpn_jax.data.density import DENSITY_MODES, check_density_mode, density_to_alpha
 
@@ -121,41 +119,6 @@ def check_scene_name(name: str) -> str:
     return name
 
 
-# ---------------------------------------------------------------------- atomic writes
-
-
-@contextlib.contextmanager
-def _atomic_file(path: Path):
-    """Yields a binary file object; on success it replaces ``path`` atomically."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            yield f
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
-
-
-def _save_npy(path: Path, array: np.ndarray) -> None:
-    with _atomic_file(path) as f:
-        np.save(f, array, allow_pickle=False)
-
-
-def _save_npz(path: Path, arrays: Mapping[str, np.ndarray], compress: bool) -> None:
-    with _atomic_file(path) as f:
-        (np.savez_compressed if compress else np.savez)(f, **arrays)
-
-
-def _save_json(path: Path, obj: Any) -> None:
-    with _atomic_file(path) as f:
-        f.write(json.dumps(obj, indent=1).encode())
-
-
 # ----------------------------------------------------------------------------- write
 
 
@@ -225,12 +188,12 @@ def save_scene(
             raise ValueError(f"{where}: extra key {key!r} is reserved ({', '.join(RESERVED_KEYS)})")
         arrays[key] = np.asarray(value)
 
-    _save_npy(obb_path(root, name), obb)
-    _save_npy(aabb_path(root, name), np.asarray(axis_aligned_hull(obb), np.float32).reshape(-1, AABB_DIM))
+    files.save_npy(obb_path(root, name), obb)
+    files.save_npy(aabb_path(root, name), np.asarray(axis_aligned_hull(obb), np.float32).reshape(-1, AABB_DIM))
     if categories is not None:
-        _save_json(labels_path(root, name), categories)
+        files.write_json(labels_path(root, name), categories)
     path = features_path(root, name)
-    _save_npz(path, arrays, compress)
+    files.save_npz(path, arrays, compress)
     return path
 
 
@@ -248,7 +211,7 @@ def save_split(path, train: Sequence[str], val: Sequence[str], test: Sequence[st
                 raise ValueError(f"save_split: scene {n!r} is in both {seen[n]} and {key}")
             seen[n] = key
     # np.array([]) would be float64; keep an (empty) unicode array so readers get strings.
-    _save_npz(path, {k: np.array(v, dtype=np.str_) for k, v in lists.items()}, compress=False)
+    files.save_npz(path, {k: np.array(v, dtype=np.str_) for k, v in lists.items()}, compress=False)
     return path
 
 

@@ -109,7 +109,7 @@ def _fail(command: str, error: Exception) -> int:
 
 def run_eval(args: argparse.Namespace) -> int:
     from nerfrpn_jax.detect.evaluate import evaluate_split, format_per_scene
-    from nerfrpn_jax.detect.proposals import write_json_atomic
+    from nerfrpn_jax import files
     from nerfrpn_jax.evaluation import format_table
 
     try:
@@ -125,7 +125,7 @@ def run_eval(args: argparse.Namespace) -> int:
     print(format_per_scene(metrics))
     print()
     print(format_table(metrics))
-    write_json_atomic(args.json, metrics)
+    files.write_json(args.json, metrics)
     print(f"wrote {args.json}")
     return 0
 

@@ -5,7 +5,7 @@ box's local axes, yaw about +z counter-clockwise. ``boxes`` are in VOXELS of the
 (voxel i covers [i, i + 1)); `Proposals.boxes_world` gives the same boxes in metres of the
 world frame through the grid's `GridFrame`.
 
-Files written by `save_proposals` (each atomically: a temporary file, then ``os.replace``):
+Files written by `save_proposals` (each atomically, through `nerfrpn_jax.files`):
 
 * ``proposals.json``: method, score kind, grid frame (bbox_min / bbox_max in metres,
   resolution, voxel size), timings, extra info, and per proposal its rank, score, voxel
@@ -19,19 +19,15 @@ Files written by `save_proposals` (each atomically: a temporary file, then ``os.
 from __future__ import annotations
 
 import dataclasses
-import json
-import math
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from nerfrpn_jax import files
 from nerfrpn_jax.boxes import BOX_DIM, GridFrame
 
 JSON_FILE = "proposals.json"
 NPZ_FILE = "proposals.npz"
-FILE_MODE = 0o644  # temporary files are created 0600; outputs are readable like ordinary files
 
 
 @dataclasses.dataclass
@@ -95,55 +91,6 @@ class Proposals:
         return dataclasses.replace(self, boxes=self.boxes[:k], scores=self.scores[:k])
 
 
-def _json_value(value):
-    """NaN / inf -> None, numpy scalars and arrays -> Python values (strict JSON)."""
-    if isinstance(value, dict):
-        return {str(k): _json_value(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_json_value(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _json_value(value.tolist())
-    if isinstance(value, np.generic):
-        value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
-
-
-def write_json_atomic(path, obj) -> Path:
-    """Writes ``obj`` as strict JSON (NaN -> null) to ``path`` atomically."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(_json_value(obj), f, indent=1, allow_nan=False)
-            f.write("\n")
-        os.chmod(tmp, FILE_MODE)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
-
-
-def write_npz_atomic(path, **arrays) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)
-        os.chmod(tmp, FILE_MODE)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
-
-
 def frame_dict(frame: GridFrame) -> dict:
     return {
         "bbox_min_m": list(frame.bbox_min),
@@ -182,19 +129,21 @@ def save_proposals(out_dir, proposals: Proposals, *, name: str = "",
         "info": proposals.info,
         **(extra or {}),
         "proposals": [
-            {"rank": i, "score": float(s), "voxel": b.tolist(), "world": _json_value(w.tolist())}
+            {"rank": i, "score": float(s), "voxel": b.tolist(), "world": files.json_value(w.tolist())}
             for i, (s, b, w) in enumerate(zip(proposals.scores, proposals.boxes, world))
         ],
     }
-    paths = {"json": write_json_atomic(out_dir / JSON_FILE, record)}
-    paths["npz"] = write_npz_atomic(
+    paths = {"json": files.write_json(out_dir / JSON_FILE, record)}
+    paths["npz"] = files.save_npz(
         out_dir / NPZ_FILE,
-        boxes_voxel=proposals.boxes,
-        boxes_world=world,
-        scores=proposals.scores,
-        bbox_min=np.asarray(proposals.frame.bbox_min, np.float64),
-        bbox_max=np.asarray(proposals.frame.bbox_max, np.float64),
-        resolution=np.asarray(proposals.frame.resolution, np.int64),
-        method=np.array(proposals.method),
+        dict(
+            boxes_voxel=proposals.boxes,
+            boxes_world=world,
+            scores=proposals.scores,
+            bbox_min=np.asarray(proposals.frame.bbox_min, np.float64),
+            bbox_max=np.asarray(proposals.frame.bbox_max, np.float64),
+            resolution=np.asarray(proposals.frame.resolution, np.int64),
+            method=np.array(proposals.method),
+        ),
     )
     return paths

@@ -14,14 +14,13 @@ then moved into place.
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from nerfrpn_jax import files
 from nerfrpn_jax.boxes import box_corners, box_corners_bev
-from nerfrpn_jax.detect.proposals import FILE_MODE, Heatmap, Proposals
+from nerfrpn_jax.detect.proposals import Heatmap, Proposals
 
 PROPOSAL_CMAP = "autumn"  # rank 0 red ... last yellow
 GT_COLOUR = "#00e5ff"
@@ -37,27 +36,8 @@ BOX_EDGES = np.array(
 )
 
 
-def _atomic_target(path: Path):
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix)
-    os.close(fd)
-    return tmp
-
-
 def _save_figure(fig, path) -> Path:
-    import matplotlib.pyplot as plt
-
-    path = Path(path)
-    tmp = _atomic_target(path)
-    try:
-        fig.savefig(tmp, dpi=110, bbox_inches="tight")
-        os.chmod(tmp, FILE_MODE)
-        os.replace(tmp, path)
-    finally:
-        plt.close(fig)
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
+    return files.save_figure(fig, path, dpi=110, bbox_inches="tight")
 
 
 def _pyplot():
@@ -195,34 +175,25 @@ def export_boxes(path, proposals: Proposals, *, top_k: int = 50, points_world: n
     shown = proposals.top(top_k)
     world = shown.boxes_world()
     colours = _score_colours(len(shown), opacity)
-    tmp = _atomic_target(path)
-    try:
-        if ext == ".ply":
-            if len(shown) == 0:
-                raise ValueError(f"export_boxes: {path}: no proposals to write")
-            data = boxes_mesh(world, colours).export(file_type="ply")
-        else:
-            scene = trimesh.Scene()
-            if len(shown):
-                scene.add_geometry(boxes_mesh(world, colours), geom_name="proposals")
-                corners = np.asarray(box_corners(world), np.float64)
-                segments = corners[:, BOX_EDGES].reshape(-1, 2, 3)
-                scene.add_geometry(trimesh.load_path(segments), geom_name="proposal_edges")
-            if points_world is not None and len(points_world):
-                pts = np.asarray(points_world, np.float64).reshape(-1, 3)
-                scene.add_geometry(trimesh.PointCloud(pts, colors=np.tile([90, 90, 90, 255], (len(pts), 1))),
-                                   geom_name="occupied_voxels")
-            if not scene.geometry:
-                raise ValueError(f"export_boxes: {path}: no proposals and no points to write")
-            data = scene.export(file_type="glb")
-        with open(tmp, "wb") as f:
-            f.write(data)
-        os.chmod(tmp, FILE_MODE)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
+    if ext == ".ply":
+        if len(shown) == 0:
+            raise ValueError(f"export_boxes: {path}: no proposals to write")
+        data = boxes_mesh(world, colours).export(file_type="ply")
+    else:
+        scene = trimesh.Scene()
+        if len(shown):
+            scene.add_geometry(boxes_mesh(world, colours), geom_name="proposals")
+            corners = np.asarray(box_corners(world), np.float64)
+            segments = corners[:, BOX_EDGES].reshape(-1, 2, 3)
+            scene.add_geometry(trimesh.load_path(segments), geom_name="proposal_edges")
+        if points_world is not None and len(points_world):
+            pts = np.asarray(points_world, np.float64).reshape(-1, 3)
+            scene.add_geometry(trimesh.PointCloud(pts, colors=np.tile([90, 90, 90, 255], (len(pts), 1))),
+                               geom_name="occupied_voxels")
+        if not scene.geometry:
+            raise ValueError(f"export_boxes: {path}: no proposals and no points to write")
+        data = scene.export(file_type="glb")
+    return files.write_bytes(path, data)
 
 
 def occupied_points(alpha: np.ndarray, frame, threshold: float = 0.5, max_points: int = 20000,

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
-import os
 
 import numpy as np
+
+from nerfrpn_jax import files
 
 
 def write_png(path: str, rgb: np.ndarray) -> None:
@@ -30,8 +31,5 @@ def write_depth_png(path: str, depth: np.ndarray) -> None:
 
 
 def _save(image, path: str) -> None:
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    tmp = os.path.join(folder, f".{os.path.basename(path)}.tmp.png")
-    image.save(tmp)
-    os.replace(tmp, path)
+    with files.atomic_file(path) as f:
+        image.save(f, format="PNG")

@@ -42,12 +42,12 @@ from __future__ import annotations
 import dataclasses
 import gzip
 import math
-import os
 import zlib
 from typing import Any, Optional
 
 import numpy as np
 
+from nerfrpn_jax import files
 from nerfrpn_jax.nerf import field as field_lib
 from nerfrpn_jax.nerf import hashgrid
 from nerfrpn_jax.nerf.sh import SH_DEGREE, SH_DIM
@@ -475,8 +475,5 @@ def export_snapshot(
         data = gzip.compress(data)
     elif compression == "zlib":
         data = zlib.compress(data)
-    tmp = path + ".tmp"
-    with open(tmp, "wb") as f:
-        f.write(data)
-    os.replace(tmp, path)
+    files.write_bytes(path, data)
     return snap

@@ -37,6 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from nerfrpn_jax import files
 from nerfrpn_jax.nerf import field as field_lib
 from nerfrpn_jax.nerf import hashgrid, occupancy, rays, render
 
@@ -394,13 +395,6 @@ def default_field_config(bbox_min, bbox_max, margin: float, grid=DEFAULT_GRID) -
 # ----------------------------------------------------------------------------- run folders
 
 
-def _write_json_atomic(path: str, obj) -> None:
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=2)
-    os.replace(tmp, path)
-
-
 def _checkpointer(run_dir: str):
     import orbax.checkpoint as ocp
 
@@ -536,8 +530,8 @@ def fit(
             "bbox_source": scene.bbox_source,
         },
     }
-    _write_json_atomic(os.path.join(run_dir, CONFIG_FILE), cfg)
-    _write_json_atomic(
+    files.write_json(os.path.join(run_dir, CONFIG_FILE), cfg)
+    files.write_json(
         os.path.join(run_dir, CAMERAS_FILE),
         {
             "train": scene.train.cameras.to_dict(),
@@ -616,5 +610,5 @@ def fit(
         "background": list(config.background),
         "bbox_source": scene.bbox_source,
     }
-    _write_json_atomic(os.path.join(run_dir, METRICS_FILE), metrics)
+    files.write_json(os.path.join(run_dir, METRICS_FILE), metrics)
     return metrics

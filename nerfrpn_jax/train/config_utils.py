@@ -24,13 +24,13 @@ import ast
 import difflib
 import importlib.util
 import json
-import os
 import sys
-import tempfile
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 import ml_collections
+
+from nerfrpn_jax import files
 from ml_collections.config_flags import config_path
 
 OVERRIDE_PREFIX = "--config."
@@ -190,19 +190,8 @@ def config_to_json(config: ml_collections.ConfigDict) -> str:
 
 
 def write_config(config: ml_collections.ConfigDict, path) -> Path:
-    """Writes `config_to_json` to ``path`` atomically (tmp file + os.replace)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(config_to_json(config) + "\n")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    """Writes `config_to_json` to ``path`` atomically (`nerfrpn_jax.files`)."""
+    return files.write_text(path, config_to_json(config) + "\n")
 
 
 def config_differences(old: dict, new: dict, prefix: str = "") -> list[str]:

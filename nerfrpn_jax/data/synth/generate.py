@@ -26,7 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from nerfrpn_jax.data.synth.transforms import ViewConfig, write_json_atomic
+from nerfrpn_jax import files
+from nerfrpn_jax.data.synth.transforms import ViewConfig
 
 SPLIT_FILE = "synth_split.npz"
 META_FILE = "synth_meta.json"
@@ -166,5 +167,5 @@ def generate_dataset(out, config: SynthConfig, workers: int = 1, progress: bool 
         "category_counts": dict(sorted(counts.items())),
         "scenes": stats,
     }
-    write_json_atomic(out / META_FILE, meta)
+    files.write_json(out / META_FILE, meta)
     return meta

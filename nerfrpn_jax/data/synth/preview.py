@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-import os
 
 import numpy as np
 
+from nerfrpn_jax import files
 from nerfrpn_jax.boxes.convention import box_corners_bev
 from nerfrpn_jax.data.synth.cameras import Intrinsics, look_at
 from nerfrpn_jax.data.synth.render import render_views
@@ -80,7 +80,4 @@ def write_preview(scene, path: str, rendered: np.ndarray | None = None, size: in
     axes[1].set_axis_off()
     axes[1].set_title("rendered view", fontsize=9)
     fig.tight_layout()
-    tmp = f"{path}.tmp"
-    fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
-    os.replace(tmp, path)
+    files.save_figure(fig, path, dpi=110)

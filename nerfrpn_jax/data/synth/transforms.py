@@ -22,11 +22,11 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 from pathlib import Path
 
 import numpy as np
 
+from nerfrpn_jax import files
 from nerfrpn_jax.data.synth.cameras import Intrinsics, trajectory
 from nerfrpn_jax.data.synth.render import render_views
 
@@ -60,21 +60,6 @@ class ViewConfig:
             )
 
 
-def _write_png(path: Path, array: np.ndarray) -> None:
-    from PIL import Image
-
-    tmp = path.with_name(f".{path.name}.tmp")
-    Image.fromarray(array).save(tmp, format="PNG", compress_level=1)  # fast; sizes stay small
-    os.replace(tmp, path)
-
-
-def write_json_atomic(path: Path, obj) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1)
-    os.replace(tmp, path)
-
-
 def write_nerf_scene(scene, out_dir, views: ViewConfig = ViewConfig(), progress: bool = False) -> dict:
     """Renders the capture of ``scene`` and writes it under ``out_dir``; returns the
     transforms dict (also written as ``out_dir/transforms.json``, last, atomically)."""
@@ -90,7 +75,7 @@ def write_nerf_scene(scene, out_dir, views: ViewConfig = ViewConfig(), progress:
     n_general = 0
     for i in range(len(c2w)):
         file_path = f"images/r_{i:04d}.png"
-        _write_png(out / file_path, np.round(rgb[i] * 255).astype(np.uint8))
+        files.save_png(out / file_path, compress_level=1, image=np.round(rgb[i] * 255).astype(np.uint8))
         frame = {
             "file_path": file_path,
             "transform_matrix": c2w[i].tolist(),
@@ -100,7 +85,7 @@ def write_nerf_scene(scene, out_dir, views: ViewConfig = ViewConfig(), progress:
         if views.depth:
             frame["depth_file_path"] = f"depth/r_{i:04d}.png"
             mm = np.clip(np.round(depth[i] / DEPTH_UNIT), 0, 65535).astype(np.uint16)
-            _write_png(out / frame["depth_file_path"], mm)
+            files.save_png(out / frame["depth_file_path"], compress_level=1, image=mm)
         every = views.test_every
         held_out = kinds[i] == "general" and every > 0 and n_general % every == every - 1
         n_general += kinds[i] == "general"
@@ -130,7 +115,7 @@ def write_nerf_scene(scene, out_dir, views: ViewConfig = ViewConfig(), progress:
         "val_filenames": list(test),
         "test_filenames": test,
     }
-    write_json_atomic(out / "transforms.json", transforms)
+    files.write_json(out / "transforms.json", transforms)
     return transforms
 
 
