@@ -1,8 +1,17 @@
-"""The `nerfrpn` command line.
+"""The `nerfrpn` command line, and its one error boundary.
 
 Each command group lives in its own module that defines `register(subparsers)`; this file
 only collects the groups that exist in the installed package. Group modules keep their heavy
 imports (jax, trimesh, ...) inside the functions they run, so `nerfrpn --help` stays fast.
+
+Errors and exit statuses (the README's "Errors and exit codes"):
+  0    success;
+  1    a bug: an unexpected exception, shown with its traceback;
+  2    an error the user can fix (`nerfrpn_jax.errors.NerfRpnError`, an OS error on a named
+       file, or a bad option): one line ``nerfrpn <command>: <message>`` on stderr;
+  3    training diverged (`nerfrpn_jax.errors.DivergedError`);
+  130  interrupted (Ctrl-C): one line, outputs left as they were before the command or whole.
+``--debug`` (before the command) or ``NERFRPN_DEBUG=1`` shows the traceback of a user error.
 """
 
 from __future__ import annotations
@@ -10,7 +19,10 @@ from __future__ import annotations
 import argparse
 import importlib
 import importlib.util
+import os
 import sys
+
+from nerfrpn_jax.errors import EXIT_INTERRUPTED, EXIT_USER_ERROR, NerfRpnError
 
 # (module, what it provides); a group is listed only if its module is installed.
 COMMAND_MODULES = (
@@ -32,11 +44,40 @@ def _available_modules():
             yield importlib.import_module(name)
 
 
+class HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """Keeps descriptions and epilogs (examples) as written; adds "(default: X)" to options
+    with a meaningful default whose help does not state it already."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        default = action.default
+        if ("default" in text or default in (None, False, argparse.SUPPRESS) or not action.option_strings
+                or isinstance(action, argparse._HelpAction)):
+            return text
+        return f"{text} (default: %(default)s)"
+
+
+class Parser(argparse.ArgumentParser):
+    """An ArgumentParser whose help shows defaults and whose errors are one line (exit 2).
+
+    Sub-command parsers made by ``add_subparsers().add_parser`` are of this class too.
+    """
+
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("formatter_class", HelpFormatter)
+        super().__init__(*args, **kwargs)
+
+    def error(self, message: str):
+        self.exit(EXIT_USER_ERROR, f"{self.prog}: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="nerfrpn",
         description="NeRF-RPN in JAX: 3D object proposals directly in radiance fields.",
     )
+    parser.add_argument("--debug", action="store_true",
+                        help="show the traceback of user errors (also NERFRPN_DEBUG=1)")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
     subparsers.required = True
     for module in _available_modules():
@@ -44,10 +85,51 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _command_name(parser: argparse.ArgumentParser, argv: list[str]) -> str:
+    """``nerfrpn nerf fit`` for ``argv = ["nerf", "fit", ...]``: the sub-command parsers' prog."""
+    for token in argv:
+        actions = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+        if not actions or token not in actions[0].choices:
+            if token.startswith("-"):
+                continue
+            break
+        parser = actions[0].choices[token]
+    return parser.prog
+
+
+def _os_error_message(error: OSError) -> str:
+    where = " -> ".join(str(f) for f in (error.filename, error.filename2) if f is not None)
+    reason = error.strerror or str(error)
+    return f"{where}: {reason}" if where else reason
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    return int(args.func(args) or 0)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    debug = os.environ.get("NERFRPN_DEBUG", "") not in ("", "0")
+    command = "nerfrpn"
+    try:
+        parser = build_parser()
+        command = _command_name(parser, argv)
+        args = parser.parse_args(argv)
+        debug = debug or args.debug
+        return int(args.func(args) or 0)
+    except NerfRpnError as e:
+        if debug:
+            raise
+        print(f"{command}: {e}", file=sys.stderr)
+        return e.exit_code
+    except OSError as e:  # a named file that cannot be read or written: the user can fix it
+        if debug or e.filename is None:
+            raise
+        print(f"{command}: {_os_error_message(e)}", file=sys.stderr)
+        return EXIT_USER_ERROR
+    except KeyboardInterrupt:
+        print(f"{command}: interrupted", file=sys.stderr)
+        sys.stdout.flush()
+        sys.stderr.flush()
+        # No interpreter teardown: XLA's threads may still be compiling, and tearing the
+        # runtime down under them crashed (exit 139). Outputs are atomic, so nothing is lost.
+        os._exit(EXIT_INTERRUPTED)
 
 
 if __name__ == "__main__":

@@ -10,8 +10,15 @@ The one owner of how nerfrpn-jax writes to disk; every module that saves somethi
   numpy values -> Python values).
 * File modes follow the process umask (``0o666 & ~umask``), as ``open()`` would give; the
   temporary files `tempfile.mkstemp` makes are 0600 and are widened before the rename.
+* `staged_dir(path)`: a folder of results written whole or not at all: the work fills a
+  temporary sibling, which replaces ``path`` only on success (whatever ``path`` held before is
+  then gone, so nothing stale stays beside the new files).
+* `check_output_file`, `check_output_dir`: checks made BEFORE any work, so a run never finds
+  out at the end that it cannot write its results.
+* `read_json`, `read_npz`, `read_npy`: reading with every failure (missing, truncated,
+  corrupt, wrong kind of file, missing key) turned into an `InputError` naming the file.
 
-This module imports nothing from the package, so every layer may use it.
+It imports only `nerfrpn_jax.errors`, so every layer may use it.
 """
 
 from __future__ import annotations
@@ -20,23 +27,31 @@ import contextlib
 import json
 import math
 import os
+import shutil
 import tempfile
 import threading
+import zipfile
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import IO, Any
 
 import numpy as np
 
+from nerfrpn_jax.errors import InputError, MissingInputError, OutputError
+
 _UMASK_LOCK = threading.Lock()
+
+
+def _umask() -> int:
+    with _UMASK_LOCK:
+        mask = os.umask(0)
+        os.umask(mask)
+    return mask
 
 
 def file_mode() -> int:
     """The mode a new file gets under the current umask (``0o666 & ~umask``)."""
-    with _UMASK_LOCK:
-        mask = os.umask(0)
-        os.umask(mask)
-    return 0o666 & ~mask
+    return 0o666 & ~_umask()
 
 
 @contextlib.contextmanager
@@ -129,3 +144,178 @@ def save_figure(fig, path: str | os.PathLike, **savefig_kwargs) -> Path:
     finally:
         plt.close(fig)
     return path
+
+
+# ----------------------------------------------------------------------------- outputs
+
+
+def _nearest_existing(path: Path) -> Path:
+    """The deepest existing ancestor of ``path`` (``path`` itself if it exists)."""
+    path = path.absolute()
+    while not path.exists() and path != path.parent:
+        path = path.parent
+    return path
+
+
+def _check_creatable(path: Path, option: str) -> None:
+    anchor = _nearest_existing(path.parent if not path.exists() else path)
+    if anchor.exists() and not anchor.is_dir() and anchor != path:
+        raise OutputError(f"{option} {path}: cannot be created under {anchor}, which is a file")
+    folder = anchor if anchor.is_dir() else anchor.parent
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise OutputError(f"{option} {path}: {folder} is not writable")
+
+
+def check_output_file(path: str | os.PathLike, option: str = "--out", suffixes: tuple[str, ...] = ()) -> Path:
+    """Checks that a result file can be written at ``path`` (its folder creatable and
+    writable, ``path`` not a folder, the suffix one of ``suffixes`` when given)."""
+    path = Path(path)
+    if suffixes and path.suffix.lower() not in suffixes:
+        raise OutputError(f"{option} {path}: expected a file name ending in {' or '.join(suffixes)}")
+    if path.is_dir():
+        raise OutputError(f"{option} {path}: is a folder, expected a file name")
+    _check_creatable(path, option)
+    if path.exists() and not os.access(path, os.W_OK):
+        raise OutputError(f"{option} {path}: exists and is not writable")
+    return path
+
+
+def is_empty_dir(path: Path) -> bool:
+    return path.is_dir() and not any(path.iterdir())
+
+
+def check_output_dir(path: str | os.PathLike, option: str = "--out", overwrite: bool = False) -> Path:
+    """Checks that a folder of results can be written at ``path``: creatable and writable, and
+    new or empty unless ``overwrite`` (then its old content is replaced, see `staged_dir`)."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise OutputError(f"{option} {path}: is a file, expected a folder")
+    _check_creatable(path, option)
+    if path.exists() and not is_empty_dir(path) and not overwrite:
+        raise OutputError(f"{option} {path}: exists and is not empty (pass --overwrite to replace it)")
+    return path
+
+
+@contextlib.contextmanager
+def staged_dir(path: str | os.PathLike, overwrite: bool = False, option: str = "--out") -> Iterator[Path]:
+    """Yields an empty temporary sibling of ``path`` to fill; on success it becomes ``path``.
+
+    On an exception (Ctrl-C included) the temporary folder is removed and ``path`` is as it was.
+    On success an existing ``path`` (allowed only when empty or with ``overwrite``) is moved
+    aside, the new folder renamed into place, and the old one deleted: a reader sees the old
+    results or the new ones, never a mixture.
+    """
+    path = check_output_dir(path, option, overwrite)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}.", suffix=".staging"))
+    try:
+        os.chmod(tmp, 0o777 & ~_umask())
+        yield tmp
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    old = None
+    if path.exists():
+        old = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}.", suffix=".old"))
+        os.rmdir(old)
+        os.replace(path, old)
+    os.replace(tmp, path)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def clear_dir(path: str | os.PathLike) -> Path:
+    """Empties the folder ``path`` (creating it if absent); for runs that write in place."""
+    path = Path(path)
+    if path.exists():
+        for child in path.iterdir():
+            if child.is_dir() and not child.is_symlink():
+                shutil.rmtree(child)
+            else:
+                child.unlink()
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+# ----------------------------------------------------------------------------- inputs
+
+
+def _check_input_file(path: Path, what: str) -> None:
+    if not path.exists():
+        raise MissingInputError(f"{what} {path}: no such file")
+    if path.is_dir():
+        raise InputError(f"{what} {path}: is a folder, expected a file")
+
+
+_MAGIC = {b"PK\x03\x04": "a .npz archive", b"PK\x05\x06": "a .npz archive (empty)",
+          b"\x93NUMPY": "a .npy array", b"\x89PNG": "a PNG image", b"\x1f\x8b": "a gzip file",
+          b"\xff\xd8\xff": "a JPEG image"}
+
+
+def sniff(path: Path) -> str:
+    """What the first bytes of ``path`` say it is ("an empty file", "a .npz archive", ...)."""
+    with open(path, "rb") as f:
+        head = f.read(8)
+    if not head:
+        return "an empty file"
+    for magic, kind in _MAGIC.items():
+        if head.startswith(magic):
+            return kind
+    return "a file of unknown kind"
+
+
+def read_json(path: str | os.PathLike, what: str = "file") -> Any:
+    """The parsed JSON at ``path``; errors name ``what`` (e.g. "--proposals") and the file."""
+    path = Path(path)
+    _check_input_file(path, what)
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError as e:
+        raise InputError(f"{what} {path}: not a text (JSON) file ({e.reason} at byte {e.start})") from e
+    except json.JSONDecodeError as e:
+        raise InputError(f"{what} {path}: invalid JSON at line {e.lineno} column {e.colno}: {e.msg}") from e
+    except OSError as e:
+        raise InputError(f"{what} {path}: cannot be read ({e.strerror or e})") from e
+
+
+def read_npz(path: str | os.PathLike, what: str = "file", keys: Iterator[str] | None = None,
+             required: tuple[str, ...] = ()) -> dict[str, np.ndarray]:
+    """Arrays of the ``.npz`` at ``path`` (``keys`` only when given), without pickles.
+
+    Raises `InputError` naming the file for a missing, truncated or corrupt archive, a file of
+    another kind (``.npy``, PNG, ...), an object array, or a ``required`` key that is absent.
+    """
+    path = Path(path)
+    _check_input_file(path, what)
+    kind = sniff(path)
+    if not kind.startswith("a .npz"):
+        raise InputError(f"{what} {path}: is {kind}, expected a .npz archive")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            found = list(data.files)
+            missing = [k for k in required if k not in found]
+            if missing:
+                raise InputError(f"{what} {path}: lacks key(s) {', '.join(missing)} (found: "
+                                 f"{', '.join(found) or 'none'})")
+            return {k: np.asarray(data[k]) for k in (found if keys is None else [k for k in keys if k in found])}
+    except InputError:
+        raise
+    except (zipfile.BadZipFile, EOFError, OSError, ValueError, KeyError) as e:
+        if "allow_pickle" in str(e) or "Object arrays" in str(e):
+            raise InputError(f"{what} {path}: holds object (pickled) arrays, which are not read") from e
+        raise InputError(f"{what} {path}: not a readable .npz archive ({type(e).__name__}: {e})") from e
+
+
+def read_npy(path: str | os.PathLike, what: str = "file", mmap: bool = False) -> np.ndarray:
+    """The array of the ``.npy`` at ``path``, without pickles; errors name the file."""
+    path = Path(path)
+    _check_input_file(path, what)
+    kind = sniff(path)
+    if kind != "a .npy array":
+        raise InputError(f"{what} {path}: is {kind}, expected a .npy array")
+    try:
+        return np.load(path, mmap_mode="r" if mmap else None, allow_pickle=False)
+    except (EOFError, OSError, ValueError) as e:
+        if "allow_pickle" in str(e) or "Object arrays" in str(e):
+            raise InputError(f"{what} {path}: holds an object (pickled) array, which is not read") from e
+        raise InputError(f"{what} {path}: not a readable .npy array ({type(e).__name__}: {e})") from e
