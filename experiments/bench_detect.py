@@ -106,11 +106,12 @@ def bench_sampling(case: str, repeats: int) -> dict:
     import jax
 
     from nerfrpn_jax.nerf import field as field_lib
-    from nerfrpn_jax.nerf import sampler, train
+    from nerfrpn_jax.nerf import sampler
+    from nerfrpn_jax.nerf.fit_config import default_field_config
 
     max_res = int(case.rsplit("_", 1)[1])
     frame = room(max_res).frame
-    field_config = train.default_field_config(frame.bbox_min, frame.bbox_max, 0.05)
+    field_config = default_field_config(frame.bbox_min, frame.bbox_max, 0.05)
     params = field_lib.init_field(jax.random.PRNGKey(0), field_config)
     directions = sampler.sphere_directions(32)
     fn = jax.jit(lambda p: sampler.sample_grid(p, field_config, frame, directions))

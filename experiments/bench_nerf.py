@@ -36,10 +36,10 @@ import time
 import jax
 import numpy as np
 
-from nerfrpn_jax import files
-from nerfrpn_jax import cli
+from nerfrpn_jax import cli, files
 from nerfrpn_jax.data import layout
-from nerfrpn_jax.nerf import rays, render, sampler, train
+from nerfrpn_jax.nerf import rays, render, run_folder, sampler, step, views
+from nerfrpn_jax.nerf.ray_pool import RayPool
 
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "bench_nerf.json")
 PLAIN = render.RenderConfig(n_samples=64, skip_empty=False, sample_budget=0)
@@ -56,21 +56,21 @@ def _median_time(fn, repeats: int) -> tuple[float, float]:
 
 def measure_training(run, scene, repeats: int, batch_rays: int) -> dict:
     """Train-step rays/s and samples/s, skipping vs plain, same batches and start state."""
-    pool = train._RayPool(scene.train, run.train_config.background, 1, run.train_config.random_background_for_hits)
+    pool = RayPool(scene.train, run.train_config.background, 1, run.train_config.random_background_for_hits)
     batches = [pool.batch(batch_rays) for _ in range(repeats + 1)]
     out = {}
     configs = {"skip": run.train_render_config, "plain": PLAIN}
     states = {}
     for name, rc in configs.items():
-        opt_state = train.make_optimizer(run.train_config).init(run.params)
-        states[name] = train.TrainState(jax.numpy.asarray(0), run.params, opt_state)
+        opt_state = step.make_optimizer(run.train_config).init(run.params)
+        states[name] = step.TrainState(jax.numpy.asarray(0), run.params, opt_state)
     samples = {name: [] for name in configs}
     times = {name: [] for name in configs}
     for i, batch in enumerate(batches):
         for name, rc in configs.items():  # interleaved: both see the same machine load
             state = jax.tree_util.tree_map(lambda x: jax.numpy.array(x, copy=True), states[name])
             start = time.perf_counter()
-            new_state, stats = train.train_step(
+            new_state, stats = step.train_step(
                 state, run.grid, batch, jax.random.PRNGKey(i),
                 field_config=run.field_config, render_config=rc, config=run.train_config,
             )
@@ -108,7 +108,7 @@ def measure_rendering(run, scene, repeats: int, chunk: int = 8192) -> dict:
     out = {}
     for name, rc in {"skip": run.render_config, "plain": PLAIN}.items():
         def fn():
-            return train.render_batch(run.params, run.grid, batch, field_config=run.field_config, render_config=rc)
+            return views.render_batch(run.params, run.grid, batch, field_config=run.field_config, render_config=rc)
 
         jax.block_until_ready(fn())
         t, tmin = _median_time(fn, repeats)
@@ -161,7 +161,7 @@ def main(argv=None) -> int:
     start = time.perf_counter()
     cli.main(fit_args)
     fit_seconds = time.perf_counter() - start
-    with open(os.path.join(run_dir, train.METRICS_FILE)) as f:
+    with open(os.path.join(run_dir, run_folder.METRICS_FILE)) as f:
         metrics = json.load(f)
 
     oracle_path = str(layout.features_path(data, name))
@@ -172,7 +172,7 @@ def main(argv=None) -> int:
     oracle = layout.load_scene(data, name)
     iou = occupancy_iou(sampled.alpha, oracle.alpha)
 
-    run = train.load_run(run_dir)
+    run = run_folder.load_run(run_dir)
     scene = rays.read_scene(scene_dir)
     training = measure_training(run, scene, args.repeats, run.train_config.batch_rays)
     rendering = measure_rendering(run, scene, args.repeats)

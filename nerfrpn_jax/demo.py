@@ -3,7 +3,7 @@ pipeline on one procedural room, on a CPU, in minutes.
 
 1. ``synth``: a furnished room (`nerfrpn_jax.data.synth`): its oracle grid and boxes in
    the released layout, and posed RGB-D renders;
-2. ``nerf fit``: the JAX hash-grid NeRF fitted to the renders (`nerfrpn_jax.nerf.train`);
+2. ``nerf fit``: the JAX hash-grid NeRF fitted to the renders (`nerfrpn_jax.nerf.fit`);
 3. ``nerf sample``: the NeRF sampled voxel for voxel on the oracle grid (so the
    generator's boxes are its ground truth), written as a dataset scene;
 4. ``detect``: the threshold baseline on the oracle grid and on the NeRF grid, and the
@@ -121,7 +121,8 @@ def run(args: argparse.Namespace) -> int:
     from nerfrpn_jax.detect.cli import write_outputs
     from nerfrpn_jax.detect.inference import CheckpointError, ModelMethod, ShippedModelMissing, load_model
     from nerfrpn_jax import files
-    from nerfrpn_jax.nerf import train as nerf_train
+    from nerfrpn_jax.nerf import fit as nerf_fit
+    from nerfrpn_jax.nerf import fit_config as nerf_fit_config
 
     config = _config(args)
     out = Path(args.out)
@@ -150,12 +151,12 @@ def run(args: argparse.Namespace) -> int:
     # 2. the NeRF
     stages.begin(f"nerf fit: JAX hash-grid NeRF, {config.nerf_steps} steps x {config.nerf_batch_rays} rays")
     run_dir = out / "nerf_run"
-    train_config = dataclasses.replace(nerf_train.TrainConfig(), steps=config.nerf_steps,
+    train_config = dataclasses.replace(nerf_fit_config.TrainConfig(), steps=config.nerf_steps,
                                        batch_rays=config.nerf_batch_rays, seed=args.seed)
-    render_config = nerf_train.DEFAULT_RENDER
+    render_config = nerf_fit_config.DEFAULT_RENDER
     if config.nerf_samples_per_ray:
         render_config = dataclasses.replace(render_config, n_samples=config.nerf_samples_per_ray)
-    nerf_metrics = nerf_train.fit(str(data_dir / "nerf" / SCENE), str(run_dir), train_config,
+    nerf_metrics = nerf_fit.fit(str(data_dir / "nerf" / SCENE), str(run_dir), train_config,
                                   render_config=render_config, progress=progress)
     print(f"      held-out PSNR {nerf_metrics['psnr_test']:.2f} dB ({nerf_metrics['eval_split']} views), "
           f"{nerf_metrics['rays_per_second']:.0f} rays/s")

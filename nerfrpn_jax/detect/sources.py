@@ -152,12 +152,12 @@ def _sampling_grid(default_box, max_res: int, bbox_from) -> tuple[GridFrame, np.
 def field_from_run(run_dir, *, max_res: int = 160, bbox_from=None, max_directions: int = 32) -> FieldInput:
     """A `nerfrpn nerf fit` run as a `FieldInput` (grid: the run's scene box at
     ``max_res``, or the grid of ``bbox_from``)."""
-    from nerfrpn_jax.nerf import sampler, train
+    from nerfrpn_jax.nerf import run_folder, sampler
 
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise FileNotFoundError(f"{run_dir}: NeRF run folder not found")
-    run = train.load_run(str(run_dir))
+    run = run_folder.load_run(str(run_dir))
     frame, gt = _sampling_grid((run.bbox_min, run.bbox_max), max_res, bbox_from)
     directions = sampler.view_directions(run.train_cameras.forward, max_directions)
     name = Path(bbox_from).stem if bbox_from else run_dir.name

@@ -114,43 +114,44 @@ def _grid_args(p) -> None:
 def run_fit(args) -> int:
     import dataclasses
 
-    from nerfrpn_jax.nerf import rays, train
+    from nerfrpn_jax.nerf import fit, rays, run_folder
+    from nerfrpn_jax.nerf.fit_config import DEFAULT_RENDER, TrainConfig
 
-    config = train.TrainConfig(seed=args.seed)
+    config = TrainConfig(seed=args.seed)
     overrides = {"steps": args.steps, "batch_rays": args.batch_rays, "holdout_every": args.holdout_every}
     config = dataclasses.replace(config, **{k: v for k, v in overrides.items() if v is not None})
-    render_config = train.DEFAULT_RENDER
+    render_config = DEFAULT_RENDER
     if args.samples_per_ray:
         render_config = dataclasses.replace(render_config, n_samples=args.samples_per_ray)
     scene = rays.read_scene(args.data, holdout_every=config.holdout_every, with_depth=not args.no_depth)
     try:
-        metrics = train.fit(
+        metrics = fit.fit(
             args.data, args.out, config, render_config=render_config, progress=not args.quiet, scene=scene
         )
-    except train.NonFiniteLossError as e:
+    except fit.NonFiniteLossError as e:
         print(f"error: {e}", file=sys.stderr)
         return 3
     print(json.dumps(metrics, indent=2))
     print(f"held-out PSNR {metrics['psnr_test']:.2f} dB over {len(metrics['psnr_test_views'])} "
-          f"{metrics['eval_split']} views; wrote {os.path.join(args.out, train.METRICS_FILE)}")
+          f"{metrics['eval_split']} views; wrote {os.path.join(args.out, run_folder.METRICS_FILE)}")
     return 0
 
 
 def run_render(args) -> int:
     import numpy as np
 
-    from nerfrpn_jax.nerf import train
+    from nerfrpn_jax.nerf import run_folder, views
     from nerfrpn_jax.nerf.images import write_depth_png, write_png
 
-    run = train.load_run(args.run)
+    run = run_folder.load_run(args.run)
     cameras, index, target = _frame(run, args.run, args.frame)
-    rgb, depth = train.render_image(
+    rgb, depth = views.render_image(
         run.params, run.grid, cameras, index, run.field_config, run.render_config, run.train_config.background
     )
     write_png(args.out, rgb)
     message = f"wrote {args.out} ({cameras.width}x{cameras.height}, frame {args.frame if args.frame is not None else 'default'})"
     if target is not None:
-        message += f"; PSNR {train.psnr(float(np.mean((np.clip(rgb, 0, 1) - target) ** 2))):.2f} dB"
+        message += f"; PSNR {views.psnr(float(np.mean((np.clip(rgb, 0, 1) - target) ** 2))):.2f} dB"
     if args.depth_out:
         write_depth_png(args.depth_out, depth)
     print(message)
@@ -279,9 +280,9 @@ def _density_mode(args) -> str:
 def run_sample(args) -> int:
     import numpy as np
 
-    from nerfrpn_jax.nerf import sampler, train
+    from nerfrpn_jax.nerf import run_folder, sampler
 
-    run = train.load_run(args.run)
+    run = run_folder.load_run(args.run)
     grid, boxes, categories = _grid_from(args, (run.bbox_min, run.bbox_max))
     directions = sampler.view_directions(run.train_cameras.forward, args.max_dirs)
     rgbsigma = sampler.sample_grid_chunked(
@@ -357,9 +358,9 @@ def occupied_box(snap):
 
 
 def run_export(args) -> int:
-    from nerfrpn_jax.nerf import ngp_snapshot, train
+    from nerfrpn_jax.nerf import ngp_snapshot, run_folder
 
-    run = train.load_run(args.run)
+    run = run_folder.load_run(args.run)
     snap = ngp_snapshot.export_snapshot(
         args.out, run.params, run.field_config, padding=args.padding, density_grid=not args.no_density_grid
     )

@@ -167,9 +167,10 @@ def test_detect_ngp_snapshot_with_the_threshold_method(tmp_path, capsys):
     import jax
 
     from nerfrpn_jax.nerf import field as field_lib
-    from nerfrpn_jax.nerf import ngp_snapshot, train
+    from nerfrpn_jax.nerf import ngp_snapshot
+    from nerfrpn_jax.nerf.fit_config import default_field_config
 
-    config = train.default_field_config(np.array([-1.0, -1.0, 0.0]), np.array([1.0, 1.0, 1.0]), 0.05)
+    config = default_field_config(np.array([-1.0, -1.0, 0.0]), np.array([1.0, 1.0, 1.0]), 0.05)
     params = field_lib.init_field(jax.random.PRNGKey(0), config)
     snapshot = tmp_path / "scene.ingp"
     ngp_snapshot.export_snapshot(str(snapshot), params, config, density_grid=False)

@@ -1,0 +1,150 @@
+"""A NeRF run folder (``RUN_DIR``): what `nerfrpn_jax.nerf.fit.fit` writes and `load_run` reads.
+
+* ``config.json``: field, render, occupancy and training configs, the scene box;
+* ``cameras.json``: the training and held-out cameras (render and sample need no images);
+* ``checkpoints/<step>/``: orbax checkpoints of params, optimizer state and occupancy grid;
+* ``metrics.json``: held-out PSNR and timing, written at the end of a fit.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from typing import Optional
+
+import jax
+import numpy as np
+
+from nerfrpn_jax import files
+from nerfrpn_jax.nerf import field as field_lib
+from nerfrpn_jax.nerf import occupancy, rays, render
+from nerfrpn_jax.nerf.fit_config import TrainConfig
+from nerfrpn_jax.nerf.step import TrainState, init_state
+
+CONFIG_FILE = "config.json"
+CAMERAS_FILE = "cameras.json"
+METRICS_FILE = "metrics.json"
+CHECKPOINT_DIR = "checkpoints"
+
+
+def write_config(
+    run_dir: str, scene_dir: str, scene, *, field_config: field_lib.FieldConfig,
+    render_config: render.RenderConfig, train_render_config: render.RenderConfig,
+    occupancy_config: occupancy.OccupancyConfig, train_config: TrainConfig,
+) -> None:
+    """RUN_DIR/config.json: the configs (``render_config`` renders, ``train_render_config``
+    was the train step's) and the scene (``scene_dir``, its transforms file and box)."""
+    cfg = {
+        "field": field_config.to_dict(),
+        "render": dataclasses.asdict(render_config),
+        "train_render": dataclasses.asdict(train_render_config),
+        "occupancy": dataclasses.asdict(occupancy_config),
+        "train": dataclasses.asdict(train_config),
+        "scene": {
+            "data": os.path.abspath(scene_dir),
+            "json": scene.path,
+            "bbox_min": scene.bbox_min.tolist(),
+            "bbox_max": scene.bbox_max.tolist(),
+            "bbox_source": scene.bbox_source,
+        },
+    }
+    files.write_json(os.path.join(run_dir, CONFIG_FILE), cfg)
+
+
+def write_cameras(run_dir: str, scene) -> None:
+    """RUN_DIR/cameras.json: the scene's train, test and all cameras, the held-out indices."""
+    files.write_json(
+        os.path.join(run_dir, CAMERAS_FILE),
+        {
+            "train": scene.train.cameras.to_dict(),
+            "test": scene.test.cameras.to_dict(),
+            "all": scene.all_cameras.to_dict(),
+            "test_indices": [int(i) for i in scene.test_indices],
+            "data_dir": os.path.dirname(os.path.abspath(scene.path)),
+        },
+    )
+
+
+def write_metrics(run_dir: str, metrics: dict) -> None:
+    """RUN_DIR/metrics.json."""
+    files.write_json(os.path.join(run_dir, METRICS_FILE), metrics)
+
+
+def _checkpointer(run_dir: str):
+    import orbax.checkpoint as ocp
+
+    options = ocp.CheckpointManagerOptions(max_to_keep=2, enable_async_checkpointing=False)
+    return ocp.CheckpointManager(os.path.abspath(os.path.join(run_dir, CHECKPOINT_DIR)), options=options)
+
+
+def save_checkpoint(run_dir: str, state: TrainState, grid: occupancy.OccupancyGrid) -> None:
+    """RUN_DIR/checkpoints/<step>/: state and occupancy grid (the newest two are kept)."""
+    import orbax.checkpoint as ocp
+
+    tree = {"step": state.step, "params": state.params, "opt_state": state.opt_state, "grid": grid._asdict()}
+    with _checkpointer(run_dir) as manager:
+        manager.save(int(state.step), args=ocp.args.StandardSave(tree), force=True)
+        manager.wait_until_finished()
+
+
+@dataclasses.dataclass
+class Run:
+    """A trained field loaded from a run folder."""
+
+    field_config: field_lib.FieldConfig
+    render_config: render.RenderConfig  # rendering (evaluation)
+    train_config: TrainConfig
+    params: field_lib.Params
+    grid: occupancy.OccupancyGrid
+    train_cameras: rays.Cameras
+    test_cameras: rays.Cameras
+    bbox_min: np.ndarray
+    bbox_max: np.ndarray
+    step: int
+    train_render_config: Optional[render.RenderConfig] = None  # what the train step used
+
+
+def _configs_from_json(cfg: dict):
+    field_config = field_lib.FieldConfig.from_dict(cfg["field"])
+    render_config = render.RenderConfig(**cfg["render"])
+    occ = occupancy.OccupancyConfig(**cfg["occupancy"])
+    t = dict(cfg["train"])
+    t["background"] = tuple(t["background"])
+    return field_config, render_config, occ, TrainConfig(**t)
+
+
+def load_run(run_dir: str) -> Run:
+    """Loads the latest checkpoint of a run folder (ValueError if there is none)."""
+    import orbax.checkpoint as ocp
+
+    config_path = os.path.join(run_dir, CONFIG_FILE)
+    if not os.path.isfile(config_path):
+        raise ValueError(f"{run_dir}: not a run folder (no {CONFIG_FILE})")
+    with open(config_path) as f:
+        cfg = json.load(f)
+    field_config, render_config, occ_config, train_config = _configs_from_json(cfg)
+    with open(os.path.join(run_dir, CAMERAS_FILE)) as f:
+        cams = json.load(f)
+    lo, hi = np.asarray(cfg["scene"]["bbox_min"]), np.asarray(cfg["scene"]["bbox_max"])
+    abstract_state = jax.eval_shape(
+        lambda: init_state(jax.random.PRNGKey(0), field_config, train_config)
+    )
+    abstract_grid = jax.eval_shape(lambda: occupancy.init_grid(occ_config, lo, hi))
+    target = {
+        "step": abstract_state.step,
+        "params": abstract_state.params,
+        "opt_state": abstract_state.opt_state,
+        "grid": abstract_grid._asdict(),
+    }
+    with _checkpointer(run_dir) as manager:
+        step = manager.latest_step()
+        if step is None:
+            raise ValueError(f"{run_dir}: no checkpoint in {CHECKPOINT_DIR}/")
+        tree = manager.restore(step, args=ocp.args.StandardRestore(target))
+    return Run(
+        field_config, render_config, train_config, tree["params"],
+        occupancy.OccupancyGrid(**tree["grid"]),
+        rays.Cameras.from_dict(cams["train"]), rays.Cameras.from_dict(cams["test"]),
+        lo, hi, int(step), render.RenderConfig(**cfg.get("train_render", cfg["render"])),
+    )
