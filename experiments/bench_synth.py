@@ -28,7 +28,7 @@ import numpy as np
 
 from nerfrpn_jax import files
 from nerfrpn_jax.data.synth.cameras import Intrinsics, trajectory, world_rays
-from nerfrpn_jax.data.synth.occupancy import rasterize
+from nerfrpn_jax.data.synth.voxelize import voxelize_alpha
 from nerfrpn_jax.data.synth.primitives import BOX
 from nerfrpn_jax.data.synth.scene import generate_scene
 from nerfrpn_jax.data.synth.transforms import ViewConfig, write_nerf_scene
@@ -78,7 +78,7 @@ def bench_grids(seeds, max_res: int) -> dict:
         total.append(time.perf_counter() - t0)
         cpu.append(time.process_time() - c0)
         t0 = time.perf_counter()
-        alpha, _ = rasterize(scene.parts, scene.frame)
+        alpha, _ = voxelize_alpha(scene.parts, scene.frame)
         raster.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
         ref = supersampled_alpha(scene.parts, scene.frame)

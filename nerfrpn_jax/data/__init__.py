@@ -1,6 +1,7 @@
 """Datasets: the released NeRF-RPN layout, density conventions, batching, augmentation.
 
-Modules: `layout` (read/write/validate features/, obb/, aabb/, labels/, split files),
+Modules: `layout` (read/write features/, obb/, aabb/, labels/, split files), `validate`
+(the dataset QA report),
 `density` (density channel -> alpha), `batching` (padding scenes into fixed-shape
 batches), `augment` (jit-able flips, rot90, small rotation + scale), `synth` (procedural
 rooms). The public names below are imported lazily so that ``import nerfrpn_jax.data.cli``
@@ -15,13 +16,13 @@ _EXPORTS = {
     "density_to_alpha_jnp": "density",
     "DatasetError": "layout",
     "MissingFileError": "layout",
-    "Scene": "layout",
+    "LabelledGrid": "layout",
     "save_scene": "layout",
     "save_split": "layout",
     "load_split": "layout",
     "load_scene": "layout",
     "list_scenes": "layout",
-    "validate_dataset": "layout",
+    "validate_dataset": "validate",
     "Batch": "batching",
     "pad_batch": "batching",
     "augment_scene": "augment",

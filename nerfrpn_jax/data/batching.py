@@ -98,17 +98,17 @@ def padded_shape(
 
 
 def _as_item(item, index: int):
-    """Scene | (grid, boxes) | (grid, boxes, name) -> (grid (W,L,H,4), boxes (N,7), name)."""
-    from nerfrpn_jax.data.layout import Scene
+    """LabelledGrid | (grid, boxes) | (grid, boxes, name) -> (grid (W,L,H,4), boxes (N,7), name)."""
+    from nerfrpn_jax.data.layout import LabelledGrid
 
-    if isinstance(item, Scene):
+    if isinstance(item, LabelledGrid):
         return item.grid(), item.boxes, item.name
     if isinstance(item, tuple | list) and len(item) in (2, 3):
         grid, boxes = item[0], item[1]
         name = str(item[2]) if len(item) == 3 else ""
         return np.asarray(grid), boxes, name
     raise ValueError(
-        f"pad_batch: item {index} must be a Scene or a (grid, boxes[, name]) tuple, "
+        f"pad_batch: item {index} must be a LabelledGrid or a (grid, boxes[, name]) tuple, "
         f"found {type(item).__name__}"
     )
 
@@ -124,7 +124,7 @@ def pad_batch(
     """Pads scenes to one shape and stacks them.
 
     Args:
-      scenes_or_arrays: a sequence of `Scene` objects or of ``(grid, boxes)`` /
+      scenes_or_arrays: a sequence of `LabelledGrid` objects or of ``(grid, boxes)`` /
         ``(grid, boxes, name)`` tuples with grid (W, L, H, 4) (R, G, B, alpha) and boxes
         (N, 7) in voxels.
       buckets: optional list of (W, L, H) shapes to choose from (see `padded_shape`).

@@ -131,7 +131,8 @@ def run_synth(args: argparse.Namespace) -> int:
 
 
 def run_validate(args: argparse.Namespace) -> int:
-    from nerfrpn_jax.data.layout import DatasetError, validate_dataset
+    from nerfrpn_jax.data.layout import DatasetError
+    from nerfrpn_jax.data.validate import validate_dataset
 
     try:
         summary = validate_dataset(args.root, args.split_file, density=args.density, progress=not args.quiet)

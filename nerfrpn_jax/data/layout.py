@@ -1,4 +1,5 @@
-"""Reading and writing the released NeRF-RPN dataset layout.
+"""Reading and writing the released NeRF-RPN dataset layout (the QA report over a whole
+split is `nerfrpn_jax.data.validate`).
 
 ::
 
@@ -58,7 +59,7 @@ class MissingFileError(DatasetError, FileNotFoundError):
 
 
 @dataclasses.dataclass
-class Scene:
+class LabelledGrid:
     """One scene of the released layout, in the detector's conventions.
 
     Attributes:
@@ -291,7 +292,7 @@ def list_scenes(root) -> list[str]:
     return sorted(p.stem for p in d.glob("*.npz") if not p.name.startswith("."))
 
 
-def load_features(path, *, density: str | None = None, delta: float = 0.01) -> Scene:
+def load_features(path, *, density: str | None = None, delta: float = 0.01) -> LabelledGrid:
     """Reads and validates one features file on its own (no ground truth needed).
 
     Args:
@@ -299,7 +300,7 @@ def load_features(path, *, density: str | None = None, delta: float = 0.01) -> S
       density, delta: as in `load_scene`.
 
     Returns:
-      a `Scene` named after the file stem, with rgb (W, L, H, 3), alpha (W, L, H), no boxes
+      a `LabelledGrid` named after the file stem, with rgb (W, L, H, 3), alpha (W, L, H), no boxes
       (``boxes`` is (0, 7)), no categories and no aabb.
 
     Raises:
@@ -338,11 +339,11 @@ def load_features(path, *, density: str | None = None, delta: float = 0.01) -> S
     except ValueError as e:
         raise DatasetError(str(e)) from e
     extras = {k: v for k, v in arrays.items() if k not in RESERVED_KEYS}
-    return Scene(name=fpath.stem, rgb=rgb, alpha=alpha, boxes=np.zeros((0, BOX_DIM), np.float32),
+    return LabelledGrid(name=fpath.stem, rgb=rgb, alpha=alpha, boxes=np.zeros((0, BOX_DIM), np.float32),
                  frame=frame, density_mode=mode, extras=extras)
 
 
-def load_scene(root, name: str, *, density: str | None = None, delta: float = 0.01) -> Scene:
+def load_scene(root, name: str, *, density: str | None = None, delta: float = 0.01) -> LabelledGrid:
     """Reads and validates one scene of the released layout.
 
     Args:
@@ -354,7 +355,7 @@ def load_scene(root, name: str, *, density: str | None = None, delta: float = 0.
       delta: step length for density mode ``"sigma"``.
 
     Returns:
-      a `Scene` with rgb (W, L, H, 3), alpha (W, L, H) and boxes (N, 7) in voxels.
+      a `LabelledGrid` with rgb (W, L, H, 3), alpha (W, L, H) and boxes (N, 7) in voxels.
 
     Raises:
       MissingFileError: no features or obb file.
@@ -528,102 +529,3 @@ def _load_labels(path: Path, n_boxes: int) -> list[str] | None:
     if len(labels) != n_boxes:
         raise DatasetError(f"{path}: {len(labels)} labels but {n_boxes} boxes")
     return labels
-
-
-# -------------------------------------------------------------------------- validate
-
-
-# Indoor rooms are mostly free space with some opaque surfaces; outside these bounds the
-# density convention is probably wrong.
-MAX_OPAQUE_FRACTION = 0.5
-
-
-def density_warning(alpha: np.ndarray, mode: str) -> str | None:
-    """A hint that the density mode may be wrong for a scene, or None.
-
-    Warns when no voxel has alpha > 0.5 (e.g. alpha data read as 'ngp_exp' gives alpha <=
-    0.027 everywhere) or when more than `MAX_OPAQUE_FRACTION` of the voxels do.
-    """
-    if alpha.size == 0:
-        return None
-    opaque = float((alpha > 0.5).mean())
-    if opaque == 0.0:
-        return (
-            f"no voxel has alpha > 0.5 (max {float(alpha.max()):.3g}) with density mode {mode!r}: "
-            "the scene looks empty; check the density mode"
-        )
-    if opaque > MAX_OPAQUE_FRACTION:
-        return (
-            f"{opaque:.0%} of the voxels have alpha > 0.5 with density mode {mode!r}: the scene "
-            "looks solid; check the density mode"
-        )
-    return None
-
-
-def validate_dataset(root, split_file, *, density: str | None = None, progress: bool = True) -> dict:
-    """Loads and checks every scene of a split; never raises for a bad scene.
-
-    Args:
-      root: dataset directory.
-      split_file: the split .npz (a bad split file does raise).
-      density: density convention, as in `load_scene`.
-      progress: show a tqdm bar.
-
-    Returns:
-      a JSON-serialisable summary: ``ok`` (bool), per split the number of scenes listed,
-      ``missing`` (split -> names listed but without a features file), ``errors`` (scene ->
-      message), ``warnings`` (scene -> `density_warning`; they do not make ``ok`` False),
-      ``unlisted`` (scenes on disk in no split), ``duplicates`` (names in more than
-      one split), ``n_boxes``, ``boxes_per_scene``, ``resolutions`` ("WxLxH" -> count),
-      ``density_modes`` (mode -> count), ``mean_alpha`` and ``occupied_fraction`` (alpha >
-      0.5) over loaded scenes.
-    """
-    from tqdm import tqdm
-
-    root = Path(root)
-    split = load_split(split_file)
-    on_disk = set(list_scenes(root)) if (root / FEATURES_DIR).is_dir() else set()
-    listed: dict[str, list[str]] = {}
-    for s in SPLITS:
-        for n in split[s]:
-            listed.setdefault(n, []).append(s)
-    summary: dict[str, Any] = {
-        "root": str(root),
-        "split_file": str(split_file),
-        "scenes": {s: len(split[s]) for s in SPLITS},
-        "missing": {s: [n for n in split[s] if n not in on_disk] for s in SPLITS},
-        "unlisted": sorted(on_disk - set(listed)),
-        "duplicates": sorted(n for n, where in listed.items() if len(where) > 1),
-        "errors": {},
-        "warnings": {},
-        "n_boxes": 0,
-        "resolutions": {},
-        "density_modes": {},
-    }
-    alpha_sum = occupied = voxels = loaded = 0
-    names = [n for n in listed if n in on_disk]
-    for name in tqdm(names, desc="validate", unit="scene", disable=not progress):
-        try:
-            scene = load_scene(root, name, density=density)
-        except (DatasetError, ValueError) as e:
-            summary["errors"][name] = str(e)
-            continue
-        loaded += 1
-        warning = density_warning(scene.alpha, scene.density_mode)
-        if warning:
-            summary["warnings"][name] = warning
-        summary["n_boxes"] += len(scene.boxes)
-        key = "x".join(str(v) for v in scene.resolution)
-        summary["resolutions"][key] = summary["resolutions"].get(key, 0) + 1
-        summary["density_modes"][scene.density_mode] = summary["density_modes"].get(scene.density_mode, 0) + 1
-        alpha_sum += float(scene.alpha.sum(dtype=np.float64))
-        occupied += int((scene.alpha > 0.5).sum())
-        voxels += scene.alpha.size
-    summary["loaded"] = loaded
-    summary["boxes_per_scene"] = summary["n_boxes"] / loaded if loaded else 0.0
-    summary["mean_alpha"] = alpha_sum / voxels if voxels else 0.0
-    summary["occupied_fraction"] = occupied / voxels if voxels else 0.0
-    summary["ok"] = not (
-        summary["errors"] or any(summary["missing"].values()) or summary["duplicates"]
-    )
-    return summary

@@ -315,7 +315,3 @@ def evaluate(
 def density_lengths(config: FieldConfig, world_lengths):
     """World lengths (metres) -> field units, the length unit of sigma."""
     return world_lengths * config.frame.scale
-
-
-def param_count(params: Params) -> int:
-    return int(sum(np.prod(a.shape) for a in jax.tree_util.tree_leaves(params)))

@@ -92,11 +92,6 @@ def lookup(grid: OccupancyGrid, points: jax.Array) -> tuple[jax.Array, jax.Array
     return occupied, density
 
 
-def is_occupied(grid: OccupancyGrid, points: jax.Array) -> jax.Array:
-    """(..., 3) world points -> (...,) bool; points outside the box are not occupied."""
-    return lookup(grid, points)[0]
-
-
 def update(
     key: jax.Array,
     grid: OccupancyGrid,

@@ -48,6 +48,7 @@ from nerfrpn_jax.train.state import (
     replicate,
     unreplicate_to_host,
 )
+from nerfrpn_jax.training import NonFiniteGuard, progress_bar
 
 log = logging.getLogger("nerfrpn_jax.train")
 
@@ -340,7 +341,7 @@ class _Run:
         self.is_main = jax.process_index() == 0
         self.best_value, self.best_step = None, None
         self.evaluations: list = []
-        self.consecutive_bad = 0
+        self.guard = NonFiniteGuard(config.train.max_consecutive_nonfinite)
         self.start_note = ""
         state = self._initial_state(resume)
         self._write_config(resume)
@@ -386,8 +387,6 @@ class _Run:
         return unreplicate_to_host(self.p_state)
 
     def loop(self, progress: bool) -> TrainResult:
-        from tqdm import tqdm
-
         s, tc = self.setup, self.config.train
         logger = _Logger(self.workdir, self.is_main, purge_step=self.start if self.start > 0 else None)
         log.info(
@@ -397,8 +396,8 @@ class _Run:
             s.batches.steps_per_epoch, self.start, s.num_steps, tc.batch_size, jax.process_count(),
             self.local_devices, f", resumed from step {self.start}" if self.start else self.start_note,
         )
-        bar = tqdm(total=s.num_steps, initial=self.start, disable=not (progress and self.is_main),
-                   dynamic_ncols=True, desc="train", unit="step")
+        bar = progress_bar(total=s.num_steps, initial=self.start, enabled=progress and self.is_main,
+                           desc="train", unit="step")
         window: list[dict] = []
         timer_start, timed_steps = None, 0
         try:
@@ -412,11 +411,12 @@ class _Run:
                     timed_steps += 1
                 rate = timed_steps / (time.perf_counter() - timer_start) if timed_steps else float("nan")
                 scalars = _scalar_metrics(_first_device(metrics))
-                if bool(metrics["finite"][0]):
-                    self.consecutive_bad = 0
+                finite = bool(metrics["finite"][0])
+                stop = self.guard.record(finite)
+                if finite:
                     window.append(scalars)
                 else:
-                    self._on_nonfinite(step, batch, metrics, scalars, logger)
+                    self._on_nonfinite(step, batch, metrics, scalars, logger, stop)
                 bar.set_postfix({k: f"{v:.4g}" for k, v in scalars.items() if k not in ("lr", "grad_norm")}
                                 | {"steps/s": f"{rate:.3g}"}, refresh=False)
                 bar.update(1)
@@ -440,9 +440,9 @@ class _Run:
         return TrainResult(state=final, step=int(final.step), evaluations=self.evaluations,
                            workdir=self.workdir)
 
-    def _on_nonfinite(self, step: int, batch, metrics: dict, scalars: dict, logger: _Logger) -> None:
-        limit = self.config.train.max_consecutive_nonfinite
-        self.consecutive_bad += 1
+    def _on_nonfinite(self, step: int, batch, metrics: dict, scalars: dict, logger: _Logger,
+                      stop: bool) -> None:
+        limit = self.guard.limit
         names = batch.flat_names()
         bad_inputs = [n for dev_names, ok in zip(batch.names, metrics["input_finite"])
                       for n, o in zip(dev_names, ok) if n and not o]
@@ -450,11 +450,11 @@ class _Run:
             "%sstep %d: non-finite loss %s on scenes %s%s; update skipped (%d consecutive, limit %d)",
             f"process {jax.process_index()}: " if jax.process_count() > 1 else "", step, scalars["loss"],
             ", ".join(names), f" (non-finite input grid: {', '.join(bad_inputs)})" if bad_inputs else "",
-            self.consecutive_bad, limit,
+            self.guard.consecutive, limit,
         )
-        logger.scalars("train", {"nonfinite_steps": self.consecutive_bad}, step + 1)
-        if self.consecutive_bad >= limit:
-            raise _nonfinite_error(self.consecutive_bad, step, names, self.checkpoints.latest_step(),
+        logger.scalars("train", {"nonfinite_steps": self.guard.consecutive}, step + 1)
+        if stop:
+            raise _nonfinite_error(self.guard.consecutive, step, names, self.checkpoints.latest_step(),
                                    self.workdir)
 
     def _maybe_evaluate(self, done: int, logger: _Logger) -> bool:
@@ -471,7 +471,7 @@ class _Run:
         log.info("step %d: eval on %s (%d scenes): %s", done, self.config.data.eval_split, len(s.eval_info),
                  ", ".join(f"{k} {v:.4f}" for k, v in headline.items()))
         value = metrics.get(ec.best_metric)
-        if self.consecutive_bad == 0 and self.checkpoints.is_improvement(value, self.best_value):
+        if self.guard.consecutive == 0 and self.checkpoints.is_improvement(value, self.best_value):
             self.best_value, self.best_step = float(value), done
             self.checkpoints.save_best(done, self.host_state(), self._meta(done) | {"metrics": headline})
             log.info("step %d: new best %s %.4f", done, ec.best_metric, self.best_value)
@@ -481,7 +481,7 @@ class _Run:
         return {"step": step, "best_value": self.best_value, "best_step": self.best_step}
 
     def _save_latest(self, done: int) -> None:
-        if self.consecutive_bad:
+        if self.guard.consecutive:
             log.warning("step %d: no checkpoint during a run of non-finite steps", done)
             return
         self.checkpoints.save_latest(done, self.host_state(), self._meta(done))

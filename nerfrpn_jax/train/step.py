@@ -32,6 +32,7 @@ import optax
 from nerfrpn_jax.data.augment import augment_scene
 from nerfrpn_jax.train import optim
 from nerfrpn_jax.train.state import TrainableModel, TrainState
+from nerfrpn_jax.training import all_finite, keep_where_finite
 
 AXIS_NAME = "batch"
 # Folded into a step key to separate the augmentation and model streams.
@@ -65,11 +66,6 @@ def augment_local_batch(key, batch: dict, kwargs: dict | None) -> dict:
     return {**batch, "grid": grid, "boxes": boxes, "mask": mask}
 
 
-def _all_finite(tree) -> jax.Array:
-    leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)]
-    return jnp.all(jnp.stack(leaves)) if leaves else jnp.array(True)
-
-
 def make_train_step(
     model: TrainableModel,
     tx: optax.GradientTransformation,
@@ -96,7 +92,7 @@ def make_train_step(
 
         (loss, (parts, model_state)), grads = jax.value_and_grad(objective, has_aux=True)(state.params)
         grads, loss, parts, model_state = mean((grads, loss, parts, model_state))
-        finite = jnp.isfinite(loss) & _all_finite(grads)
+        finite = jnp.isfinite(loss) & all_finite(grads)
 
         lr = schedule(state.step)
         opt_state = optim.with_learning_rate(state.opt_state, lr)
@@ -104,7 +100,7 @@ def make_train_step(
         params = optax.apply_updates(state.params, updates)
 
         def guarded(new, old):
-            return jax.tree.map(lambda n, o: jnp.where(finite, n, o), new, old)
+            return keep_where_finite(finite, new, old)
 
         new_state = state.replace(
             step=state.step + 1,

@@ -7,7 +7,7 @@ from hypothesis import strategies as st
 
 from nerfrpn_jax.boxes import GridFrame
 from nerfrpn_jax.data.batching import pad_batch, padded_shape
-from nerfrpn_jax.data.layout import Scene
+from nerfrpn_jax.data.layout import LabelledGrid
 
 
 def item(rng, shape, n_boxes, name=""):
@@ -39,7 +39,7 @@ def test_shapes_masks_and_contents():
 def test_scene_objects_and_options():
     rng = np.random.default_rng(1)
     grid, boxes = item(rng, (20, 12, 8), 2)
-    scene = Scene("s", grid[..., :3], grid[..., 3], boxes, GridFrame((0, 0, 0), (2.0, 1.2, 0.8), (20, 12, 8)), "alpha")
+    scene = LabelledGrid("s", grid[..., :3], grid[..., 3], boxes, GridFrame((0, 0, 0), (2.0, 1.2, 0.8), (20, 12, 8)), "alpha")
     batch = pad_batch([scene], multiple=8, max_boxes=5, square_xy=True)
     assert batch.grid.shape == (1, 24, 24, 8, 4) and batch.boxes.shape == (1, 5, 7)
     np.testing.assert_array_equal(batch.grid[0, :20, :12, :8], grid)
@@ -74,7 +74,7 @@ def test_bad_items():
         pad_batch([(grid, boxes[:, :6], "x")])
     with pytest.raises(ValueError, match="negative size"):
         pad_batch([(grid, -boxes)])
-    with pytest.raises(ValueError, match="Scene or a"):
+    with pytest.raises(ValueError, match="LabelledGrid or a"):
         pad_batch([grid])
     with pytest.raises(ValueError, match="multiple"):
         pad_batch([(grid, boxes)], multiple=0)

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from nerfrpn_jax.data import layout
+from nerfrpn_jax.data import layout, validate
 from nerfrpn_jax.data.density import DENSITY_MODES
 from nerfrpn_jax.data.layout import DatasetError, MissingFileError
 
@@ -346,7 +346,7 @@ def test_validate_dataset(tmp_path):
         layout.save_scene(tmp_path, name, random_grid(rng), BBOX_MIN, BBOX_MAX, boxes, density="alpha")
     np.save(tmp_path / "obb" / "c.npy", np.zeros((1, 5), np.float32))  # broken
     split = layout.save_split(tmp_path / "x_split.npz", ["a", "b"], ["c"], ["gone"])
-    summary = layout.validate_dataset(tmp_path, split, progress=False)
+    summary = validate.validate_dataset(tmp_path, split, progress=False)
     assert summary["ok"] is False
     assert summary["scenes"] == {"train": 2, "val": 1, "test": 1}
     assert summary["missing"] == {"train": [], "val": [], "test": ["gone"]}
@@ -358,11 +358,11 @@ def test_validate_dataset(tmp_path):
     json.dumps(summary)  # serialisable for the CLI
 
     # A wrong density flag is reported for every scene instead of passing silently.
-    bad_flag = layout.validate_dataset(tmp_path, split, density="relu", progress=False)
+    bad_flag = validate.validate_dataset(tmp_path, split, density="relu", progress=False)
     assert set(bad_flag["errors"]) == {"a", "b", "c"} and "'relu' was requested" in bad_flag["errors"]["a"]
 
     good = layout.save_split(tmp_path / "good_split.npz", ["a"], ["b"], ["extra"])
-    summary = layout.validate_dataset(tmp_path, good, progress=False)
+    summary = validate.validate_dataset(tmp_path, good, progress=False)
     assert summary["ok"] is True and summary["unlisted"] == ["c"]
 
 
@@ -376,11 +376,11 @@ def test_density_warning_flags_a_wrong_mode(tmp_path):
     (tmp_path / "obb").mkdir()
     np.save(tmp_path / "obb" / "r.npy", BOXES)
     split = layout.save_split(tmp_path / "s_split.npz", ["r"], [], [])
-    right = layout.validate_dataset(tmp_path, split, density="alpha", progress=False)
+    right = validate.validate_dataset(tmp_path, split, density="alpha", progress=False)
     assert right["ok"] and right["warnings"] == {}
-    wrong = layout.validate_dataset(tmp_path, split, density="ngp_exp", progress=False)
+    wrong = validate.validate_dataset(tmp_path, split, density="ngp_exp", progress=False)
     assert wrong["ok"] and "looks empty" in wrong["warnings"]["r"] and "'ngp_exp'" in wrong["warnings"]["r"]
-    assert layout.density_warning(np.ones((4, 4)), "relu").endswith("check the density mode")
+    assert validate.density_warning(np.ones((4, 4)), "relu").endswith("check the density mode")
 
 
 def test_load_features_needs_no_ground_truth(good_scene):

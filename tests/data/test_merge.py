@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from nerfrpn_jax import cli
-from nerfrpn_jax.data import layout
+from nerfrpn_jax.data import layout, validate
 from nerfrpn_jax.data.merge import MERGED_SPLIT, MergeSource, merge_datasets, parse_source
 
 
@@ -30,7 +30,7 @@ def test_merge_keeps_splits_prefixes_and_repeats(tmp_path):
     merged = layout.load_scene(tmp_path / "m", "nerf_s1_r2")
     assert merged.categories == ["chair"] and np.allclose(merged.alpha, 0.9)
     assert (tmp_path / "m" / "features" / "s0.npz").is_symlink()
-    assert layout.validate_dataset(tmp_path / "m", tmp_path / "m" / MERGED_SPLIT, progress=False)["ok"]
+    assert validate.validate_dataset(tmp_path / "m", tmp_path / "m" / MERGED_SPLIT, progress=False)["ok"]
 
 
 def test_merge_errors_name_the_problem(tmp_path):

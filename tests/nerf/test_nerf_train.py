@@ -155,7 +155,8 @@ def test_the_step_vmaps_over_scenes(toy_scene_dir):
     scene = rays.read_scene(toy_scene_dir, holdout_every=CONFIG.holdout_every)
     field_config = fit_config.default_field_config(scene.bbox_min, scene.bbox_max, CONFIG.field_margin, GRID)
     kwargs = {"field_config": field_config, "render_config": RENDER, "config": CONFIG}
-    states = [jax.tree.map(np.array, step.init_state(jax.random.PRNGKey(i), field_config, CONFIG)) for i in (0, 1)]
+    states = [jax.tree.map(np.array, step.init_state(jax.random.PRNGKey(i), field_config, CONFIG))
+              for i in (0, 1)]
     grid = occupancy.init_grid(OCCUPANCY, scene.bbox_min, scene.bbox_max)
     pool = RayPool(scene.train, CONFIG.background, 0)
     batches = [pool.batch(128), pool.batch(128)]
@@ -165,7 +166,9 @@ def test_the_step_vmaps_over_scenes(toy_scene_dir):
         stack(*states), stack(grid, grid), stack(*batches), stack(*keys)
     )
     for i in (0, 1):
-        one, one_stats = step.train_step(jax.tree.map(np.array, states[i]), grid, batches[i], keys[i], **kwargs)
+        one, one_stats = step.train_step(
+            jax.tree.map(np.array, states[i]), grid, batches[i], keys[i], **kwargs
+        )
         np.testing.assert_allclose(float(many_stats["loss"][i]), float(one_stats["loss"]), rtol=1e-5)
         for a, b in zip(jax.tree.leaves(one), jax.tree.leaves(many)):
             np.testing.assert_allclose(np.asarray(b[i]), np.asarray(a), rtol=1e-4, atol=1e-6)

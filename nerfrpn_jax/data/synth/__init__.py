@@ -4,8 +4,8 @@
 with tight yaw-oriented boxes, unlabelled clutter, walls/floor/ceiling as background) and
 its anti-aliased oracle grid; `transforms.write_nerf_scene` renders posed images for NeRF
 fitting; `generate.generate_dataset` writes a whole dataset in the released layout.
-Modules, lowest first: textures, primitives, furniture, room, placement, occupancy,
-corruption, scene, mesh, cameras, render, transforms, preview, generate.
+Modules, lowest first: textures, primitives, furniture, room, collision, placement, clutter,
+recipes, voxelize, corruption, scene, mesh, cameras, render, transforms, preview, generate.
 """
 
 from nerfrpn_jax.data.synth.furniture import CATEGORIES

@@ -15,12 +15,12 @@ import numpy as np
 
 from nerfrpn_jax.boxes.convention import GridFrame, canonicalize_boxes
 from nerfrpn_jax.data.synth.corruption import corrupt_grid, parse_corruption
-from nerfrpn_jax.data.synth.occupancy import cubic_grid_frame, rasterize, voxel_albedo
-from nerfrpn_jax.data.synth.placement import MAX_OBJECTS, PlacedObject, lay_out
+from nerfrpn_jax.data.synth.voxelize import cubic_grid_frame, voxelize_alpha, voxel_albedo
+from nerfrpn_jax.data.synth.placement import MAX_OBJECTS, PlacedObject
+from nerfrpn_jax.data.synth.recipes import lay_out
 from nerfrpn_jax.data.synth.primitives import BACKGROUND, CLUTTER, PartTable, local_extents
 from nerfrpn_jax.data.synth.room import Room, make_room
 
-EMPTY = -3  # owner code of voxels no part touches
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -72,13 +72,6 @@ class SynthScene:
         from nerfrpn_jax.data.synth.mesh import RoomMesh
 
         return RoomMesh(self.parts)
-
-    def owner_grid(self) -> np.ndarray:
-        """(W, L, H) int32: labelled object index (>= 0) of each voxel's dominant part,
-        `BACKGROUND` (-1) for the shell, `CLUTTER` (-2) for clutter, `EMPTY` (-3) for empty voxels."""
-        return np.where(
-            self.part_id >= 0, self.parts.owner[np.maximum(self.part_id, 0)], EMPTY
-        ).astype(np.int32)
 
 
 def object_box_world(obj: PlacedObject) -> np.ndarray:
@@ -132,7 +125,7 @@ def generate_scene(
     table = PartTable.from_parts(parts, owners, seed=int(texture_rng.integers(2**31 - 1)))
     boxes_world = padded_box_op(canonicalize_boxes, np.stack([object_box_world(o) for o in lay.objects]))
     frame = cubic_grid_frame(room.grid_min, room.grid_max, max_res)
-    alpha, part_id = rasterize(table, frame, supersample)
+    alpha, part_id = voxelize_alpha(table, frame, supersample)
     rgb = voxel_albedo(table, frame, part_id)
     if spec:
         interior = _interior_mask(frame, room)

@@ -6,12 +6,20 @@ import shapely.geometry
 
 from nerfrpn_jax.boxes.convention import box_corners_bev
 from nerfrpn_jax.data.synth import CATEGORIES
-from nerfrpn_jax.data.synth.placement import MAX_OBJECTS, MIN_OBJECTS, lay_out
+from nerfrpn_jax.data.synth.placement import MAX_OBJECTS, MIN_OBJECTS
 from nerfrpn_jax.data.synth.primitives import BACKGROUND, BOX, CLUTTER
+from nerfrpn_jax.data.synth.recipes import lay_out
 from nerfrpn_jax.data.synth.room import make_room
 from nerfrpn_jax.data.synth.scene import generate_scene
 
 SEEDS = (11, 12, 13)
+EMPTY = -3  # owner code of voxels no part touches
+
+
+def owner_grid(scene) -> np.ndarray:
+    """(W, L, H) int32: labelled object index (>= 0) of each voxel's dominant part,
+    `BACKGROUND` (-1) for the shell, `CLUTTER` (-2) for clutter, `EMPTY` (-3) for empty voxels."""
+    return np.where(scene.part_id >= 0, scene.parts.owner[np.maximum(scene.part_id, 0)], EMPTY).astype(np.int32)
 
 
 @pytest.fixture(scope="module")
@@ -166,7 +174,7 @@ def test_boxes_contain_their_voxels(scenes):
     """Voxels an object dominates lie in its box; boxes hold far more density than free space."""
     for scene in scenes:
         alpha = scene.alpha.reshape(-1)
-        owner = scene.owner_grid().reshape(-1)
+        owner = owner_grid(scene).reshape(-1)
         idx = np.indices(scene.alpha.shape).reshape(3, -1).T + 0.5  # voxel centres (voxel units)
         near_any = np.zeros(alpha.size, bool)
         box_means = []
@@ -193,7 +201,7 @@ def test_boxes_contain_their_voxels(scenes):
 
 def test_owner_codes(scenes):
     for scene in scenes:
-        owner = scene.owner_grid()
+        owner = owner_grid(scene)
         assert (owner == BACKGROUND).any() and (owner == CLUTTER).any()
         assert set(np.unique(scene.parts.owner)) >= set(range(len(scene.categories)))
 

@@ -1,4 +1,4 @@
-"""Primitives, analytic occupancy, textures, footprint tests, corruption."""
+"""Primitives, analytic voxelisation, textures, footprint tests, corruption."""
 
 import numpy as np
 import pytest
@@ -9,8 +9,8 @@ from hypothesis import strategies as st
 
 from nerfrpn_jax.boxes.convention import GridFrame
 from nerfrpn_jax.data.synth.corruption import corrupt_grid, parse_corruption
-from nerfrpn_jax.data.synth.occupancy import cubic_grid_frame, rasterize, voxel_albedo
-from nerfrpn_jax.data.synth.placement import Footprint, footprints_overlap
+from nerfrpn_jax.data.synth.voxelize import cubic_grid_frame, voxelize_alpha, voxel_albedo
+from nerfrpn_jax.data.synth.collision import Footprint, footprints_overlap
 from nerfrpn_jax.data.synth.primitives import PartTable, box, cylinder, local_extents, part_meshes
 from nerfrpn_jax.data.synth.textures import PATTERNS, Material, albedo
 
@@ -51,7 +51,7 @@ def test_axis_aligned_box_occupancy_is_exact():
     frame = _frame(16, 2.0)  # voxel 0.125 m
     lo, hi = np.array([-0.33, -0.2, 0.05]), np.array([0.41, 0.52, 0.31])
     table = PartTable.from_parts([box((lo + hi) / 2, hi - lo, RED)], [0], seed=0)
-    alpha, pid = rasterize(table, frame)
+    alpha, pid = voxelize_alpha(table, frame)
     v = 0.125
     edges = np.arange(17) * v - 1.0
     cover = [
@@ -74,7 +74,7 @@ def test_axis_aligned_box_occupancy_is_exact():
 def test_occupancy_integrates_to_the_volume(part):
     table = PartTable.from_parts([part], [0], seed=0)
     frame = _frame(32, 2.0)
-    alpha, _ = rasterize(table, frame)
+    alpha, _ = voxelize_alpha(table, frame)
     volume = alpha.sum() * np.prod(frame.voxel_size)
     assert volume == pytest.approx(_volume_by_sampling(table, 0), rel=0.02)
     assert 0.0 <= alpha.min() and alpha.max() <= 1.0
@@ -84,9 +84,9 @@ def test_touching_parts_add_up_and_overlaps_cap_at_one():
     frame = _frame(8, 2.0)  # voxel 0.25 m, boundary at x = 0.1 splits voxels
     a = box((-0.45, 0, 0), (1.1, 0.5, 0.5), RED)
     b = box((0.55, 0, 0), (0.9, 0.5, 0.5), RED)
-    alpha, _ = rasterize(PartTable.from_parts([a, b], [0, 1], seed=0), frame)
+    alpha, _ = voxelize_alpha(PartTable.from_parts([a, b], [0, 1], seed=0), frame)
     assert alpha.sum() * 0.25**3 == pytest.approx(2.0 * 0.5 * 0.5, rel=1e-6)
-    alpha2, _ = rasterize(PartTable.from_parts([a, a], [0, 0], seed=0), frame)
+    alpha2, _ = voxelize_alpha(PartTable.from_parts([a, a], [0, 0], seed=0), frame)
     assert alpha2.max() == 1.0
 
 
@@ -163,7 +163,7 @@ def test_voxel_albedo_uses_the_dominant_part():
     table = PartTable.from_parts(
         [box((-0.5, 0, 0), (1.0, 2.0, 2.0), blue), box((0.5, 0, 0), (1.0, 2.0, 2.0), green)], [0, 1], seed=0
     )
-    alpha, pid = rasterize(table, frame)
+    alpha, pid = voxelize_alpha(table, frame)
     rgb = voxel_albedo(table, frame, pid)
     assert (rgb[:4, ..., 2] > 0.8).all() and (rgb[:4, ..., 1] == 0).all()
     assert (rgb[4:, ..., 1] > 0.8).all() and (rgb[4:, ..., 2] == 0).all()

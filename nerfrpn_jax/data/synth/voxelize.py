@@ -1,4 +1,5 @@
-"""The oracle grid: anti-aliased solid occupancy of all parts on voxel centres, plus albedo.
+"""The oracle grid: voxelisation of all parts into anti-aliased alpha (covered volume fraction) on
+voxel centres, plus albedo.
 
 Every voxel's alpha is the fraction of the voxel's volume covered by solid parts, computed
 analytically per part instead of by supersampling the whole grid:
@@ -55,7 +56,7 @@ def _overlap_1d(x: np.ndarray, half_extent: float, voxel: float) -> np.ndarray:
     return np.clip(upper - lower, 0.0, voxel) / voxel
 
 
-def rasterize(parts: PartTable, frame: GridFrame, supersample: int = 4) -> tuple[np.ndarray, np.ndarray]:
+def voxelize_alpha(parts: PartTable, frame: GridFrame, supersample: int = 4) -> tuple[np.ndarray, np.ndarray]:
     """Anti-aliased occupancy of ``parts`` on the voxel centres of ``frame``.
 
     Args:
@@ -69,7 +70,7 @@ def rasterize(parts: PartTable, frame: GridFrame, supersample: int = 4) -> tuple
     """
     vs = frame.voxel_size
     if not np.allclose(vs, vs[0], rtol=1e-6):
-        raise ValueError(f"rasterize: voxels must be cubic, found sizes {vs}")
+        raise ValueError(f"voxelize_alpha: voxels must be cubic, found sizes {vs}")
     v = float(vs[0])
     res = np.asarray(frame.resolution)
     origin = np.asarray(frame.bbox_min)
