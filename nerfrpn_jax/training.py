@@ -1,5 +1,5 @@
 """What the NeRF fit (`nerfrpn_jax.nerf.fit`) and the detector loop (`nerfrpn_jax.train.loop`)
-share: the non-finite step guard and the progress bar.
+share: the non-finite step guard, its error and the progress bar.
 
 The guard has two halves. Inside a jitted step, `all_finite` of the loss and gradients
 decides, and `keep_where_finite` keeps the old parameters / optimizer state where it is False
@@ -26,6 +26,11 @@ def all_finite(tree) -> jax.Array:
 def keep_where_finite(finite, new, old):
     """``new`` where the () bool ``finite`` holds, else ``old`` (trees of the same structure)."""
     return jax.tree.map(lambda n, o: jnp.where(finite, n, o), new, old)
+
+
+class NonFiniteLossError(RuntimeError):
+    """Too many consecutive non-finite training steps; the run was stopped (the message says
+    where the last good checkpoint is and what to change)."""
 
 
 @dataclasses.dataclass

@@ -116,6 +116,7 @@ def run_fit(args) -> int:
 
     from nerfrpn_jax.nerf import fit, rays, run_folder
     from nerfrpn_jax.nerf.fit_config import DEFAULT_RENDER, TrainConfig
+    from nerfrpn_jax.training import NonFiniteLossError
 
     config = TrainConfig(seed=args.seed)
     overrides = {"steps": args.steps, "batch_rays": args.batch_rays, "holdout_every": args.holdout_every}
@@ -128,7 +129,7 @@ def run_fit(args) -> int:
         metrics = fit.fit(
             args.data, args.out, config, render_config=render_config, progress=not args.quiet, scene=scene
         )
-    except fit.NonFiniteLossError as e:
+    except NonFiniteLossError as e:
         print(f"error: {e}", file=sys.stderr)
         return 3
     print(json.dumps(metrics, indent=2))

@@ -29,10 +29,7 @@ from nerfrpn_jax.nerf.fit_config import (
 from nerfrpn_jax.nerf.ray_pool import RayPool, scene_background
 from nerfrpn_jax.nerf.step import init_state, train_step, update_occupancy
 from nerfrpn_jax.nerf.views import psnr, render_image
-
-
-class NonFiniteLossError(RuntimeError):
-    """Too many consecutive non-finite NeRF train steps; the fit was stopped."""
+from nerfrpn_jax.training import NonFiniteLossError
 
 
 def _target_image(posed: rays.PosedImages, i: int, background) -> np.ndarray:

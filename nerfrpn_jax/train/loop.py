@@ -48,13 +48,9 @@ from nerfrpn_jax.train.state import (
     replicate,
     unreplicate_to_host,
 )
-from nerfrpn_jax.training import NonFiniteGuard, progress_bar
+from nerfrpn_jax.training import NonFiniteGuard, NonFiniteLossError, progress_bar
 
 log = logging.getLogger("nerfrpn_jax.train")
-
-
-class NonFiniteLossError(RuntimeError):
-    """Too many consecutive non-finite training steps; the run was stopped."""
 
 
 class TrainSetupError(ValueError):

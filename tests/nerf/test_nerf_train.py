@@ -20,6 +20,7 @@ from nerfrpn_jax.nerf import (
     step,
 )
 from nerfrpn_jax.nerf.ray_pool import RayPool, scene_background
+from nerfrpn_jax.training import NonFiniteLossError
 
 GRID = hashgrid.HashGridConfig.from_finest(
     n_levels=8, n_features=2, log2_table_size=12, base_resolution=8, finest_resolution=128
@@ -136,7 +137,7 @@ def test_fit_stops_after_consecutive_non_finite_steps(toy_scene_dir, tmp_path):
     config = fit_config.TrainConfig(
         steps=40, batch_rays=256, lr=float("nan"), max_consecutive_nonfinite=5, checkpoint_every=0
     )
-    with pytest.raises(fit.NonFiniteLossError, match="5 consecutive non-finite steps"):
+    with pytest.raises(NonFiniteLossError, match="5 consecutive non-finite steps"):
         fit.fit(
             toy_scene_dir, str(tmp_path / "run"), config, grid_config=GRID, render_config=RENDER,
             occupancy_config=OCCUPANCY, progress=False,
