@@ -108,7 +108,9 @@ def measure_rendering(run, scene, repeats: int, chunk: int = 8192) -> dict:
     out = {}
     for name, rc in {"skip": run.render_config, "plain": PLAIN}.items():
         def fn():
-            return views.render_batch(run.params, run.grid, batch, field_config=run.field_config, render_config=rc)
+            return views.render_batch(
+                run.params, run.grid, batch, field_config=run.field_config, render_config=rc
+            )
 
         jax.block_until_ready(fn())
         t, tmin = _median_time(fn, repeats)

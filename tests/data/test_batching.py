@@ -39,7 +39,8 @@ def test_shapes_masks_and_contents():
 def test_scene_objects_and_options():
     rng = np.random.default_rng(1)
     grid, boxes = item(rng, (20, 12, 8), 2)
-    scene = LabelledGrid("s", grid[..., :3], grid[..., 3], boxes, GridFrame((0, 0, 0), (2.0, 1.2, 0.8), (20, 12, 8)), "alpha")
+    frame = GridFrame((0, 0, 0), (2.0, 1.2, 0.8), (20, 12, 8))
+    scene = LabelledGrid("s", grid[..., :3], grid[..., 3], boxes, frame, "alpha")
     batch = pad_batch([scene], multiple=8, max_boxes=5, square_xy=True)
     assert batch.grid.shape == (1, 24, 24, 8, 4) and batch.boxes.shape == (1, 5, 7)
     np.testing.assert_array_equal(batch.grid[0, :20, :12, :8], grid)

@@ -19,7 +19,8 @@ EMPTY = -3  # owner code of voxels no part touches
 def owner_grid(scene) -> np.ndarray:
     """(W, L, H) int32: labelled object index (>= 0) of each voxel's dominant part,
     `BACKGROUND` (-1) for the shell, `CLUTTER` (-2) for clutter, `EMPTY` (-3) for empty voxels."""
-    return np.where(scene.part_id >= 0, scene.parts.owner[np.maximum(scene.part_id, 0)], EMPTY).astype(np.int32)
+    owner = scene.parts.owner[np.maximum(scene.part_id, 0)]
+    return np.where(scene.part_id >= 0, owner, EMPTY).astype(np.int32)
 
 
 @pytest.fixture(scope="module")
