@@ -155,12 +155,13 @@ def test_the_step_vmaps_over_scenes(toy_scene_dir):
     """`apply_step` vmapped over two (state, grid, batch, key) equals two separate steps."""
     scene = rays.read_scene(toy_scene_dir, holdout_every=CONFIG.holdout_every)
     field_config = fit_config.default_field_config(scene.bbox_min, scene.bbox_max, CONFIG.field_margin, GRID)
+    # The configs and batch size of the non-finite test: the single-scene step compiles once.
     kwargs = {"field_config": field_config, "render_config": RENDER, "config": CONFIG}
     states = [jax.tree.map(np.array, step.init_state(jax.random.PRNGKey(i), field_config, CONFIG))
               for i in (0, 1)]
     grid = occupancy.init_grid(OCCUPANCY, scene.bbox_min, scene.bbox_max)
     pool = RayPool(scene.train, CONFIG.background, 0)
-    batches = [pool.batch(128), pool.batch(128)]
+    batches = [pool.batch(256), pool.batch(256)]
     keys = [jax.random.PRNGKey(5), jax.random.PRNGKey(6)]
     stack = lambda *trees: jax.tree.map(lambda *x: np.stack(x), *trees)  # noqa: E731
     many, many_stats = jax.jit(jax.vmap(lambda s, g, b, k: step.apply_step(s, g, b, k, **kwargs)))(
@@ -170,6 +171,7 @@ def test_the_step_vmaps_over_scenes(toy_scene_dir):
         one, one_stats = step.train_step(
             jax.tree.map(np.array, states[i]), grid, batches[i], keys[i], **kwargs
         )
+        assert bool(one_stats["finite"]) and "depth_window" in one_stats
         np.testing.assert_allclose(float(many_stats["loss"][i]), float(one_stats["loss"]), rtol=1e-5)
         for a, b in zip(jax.tree.leaves(one), jax.tree.leaves(many)):
             np.testing.assert_allclose(np.asarray(b[i]), np.asarray(a), rtol=1e-4, atol=1e-6)
