@@ -240,11 +240,12 @@ def clear_dir(path: str | os.PathLike) -> Path:
 # ----------------------------------------------------------------------------- inputs
 
 
-def _check_input_file(path: Path, what: str) -> None:
+def _check_input_file(path: Path, what: str, error: type[InputError]) -> None:
     if not path.exists():
-        raise MissingInputError(f"{what} {path}: no such file")
+        missing = error if issubclass(error, MissingInputError) else MissingInputError
+        raise missing(f"{what} {path}: no such file")
     if path.is_dir():
-        raise InputError(f"{what} {path}: is a folder, expected a file")
+        raise error(f"{what} {path}: is a folder, expected a file")
 
 
 _MAGIC = {b"PK\x03\x04": "a .npz archive", b"PK\x05\x06": "a .npz archive (empty)",
@@ -264,58 +265,62 @@ def sniff(path: Path) -> str:
     return "a file of unknown kind"
 
 
-def read_json(path: str | os.PathLike, what: str = "file") -> Any:
-    """The parsed JSON at ``path``; errors name ``what`` (e.g. "--proposals") and the file."""
+def read_json(path: str | os.PathLike, what: str = "file", error: type[InputError] = InputError) -> Any:
+    """The parsed JSON at ``path``; errors (of class ``error``) name ``what`` and the file."""
     path = Path(path)
-    _check_input_file(path, what)
+    _check_input_file(path, what, error)
     try:
         return json.loads(path.read_text(encoding="utf-8"))
     except UnicodeDecodeError as e:
-        raise InputError(f"{what} {path}: not a text (JSON) file ({e.reason} at byte {e.start})") from e
+        raise error(f"{what} {path}: not a text (JSON) file ({e.reason} at byte {e.start})") from e
     except json.JSONDecodeError as e:
-        raise InputError(f"{what} {path}: invalid JSON at line {e.lineno} column {e.colno}: {e.msg}") from e
+        raise error(f"{what} {path}: invalid JSON at line {e.lineno} column {e.colno}: {e.msg}") from e
     except OSError as e:
-        raise InputError(f"{what} {path}: cannot be read ({e.strerror or e})") from e
+        raise error(f"{what} {path}: cannot be read ({e.strerror or e})") from e
 
 
 def read_npz(path: str | os.PathLike, what: str = "file", keys: Iterator[str] | None = None,
-             required: tuple[str, ...] = ()) -> dict[str, np.ndarray]:
-    """Arrays of the ``.npz`` at ``path`` (``keys`` only when given), without pickles.
+             required: tuple[str, ...] = (), error: type[InputError] = InputError,
+             allow_pickle: bool = False) -> dict[str, np.ndarray]:
+    """Arrays of the ``.npz`` at ``path`` (``keys`` only when given), without pickles unless
+    ``allow_pickle``.
 
-    Raises `InputError` naming the file for a missing, truncated or corrupt archive, a file of
-    another kind (``.npy``, PNG, ...), an object array, or a ``required`` key that is absent.
+    Raises ``error`` (an `InputError`) naming the file for a missing, truncated or corrupt
+    archive, a file of another kind (``.npy``, PNG, ...), an object array, or a ``required``
+    key that is absent.
     """
     path = Path(path)
-    _check_input_file(path, what)
+    _check_input_file(path, what, error)
     kind = sniff(path)
     if not kind.startswith("a .npz"):
-        raise InputError(f"{what} {path}: is {kind}, expected a .npz archive")
+        raise error(f"{what} {path}: is {kind}, expected a .npz archive")
     try:
-        with np.load(path, allow_pickle=False) as data:
+        with np.load(path, allow_pickle=allow_pickle) as data:
             found = list(data.files)
             missing = [k for k in required if k not in found]
             if missing:
-                raise InputError(f"{what} {path}: lacks key(s) {', '.join(missing)} (found: "
-                                 f"{', '.join(found) or 'none'})")
+                raise error(f"{what} {path}: lacks key(s) {', '.join(missing)}; found "
+                            f"{', '.join(found) or 'none'}")
             return {k: np.asarray(data[k]) for k in (found if keys is None else [k for k in keys if k in found])}
     except InputError:
         raise
     except (zipfile.BadZipFile, EOFError, OSError, ValueError, KeyError) as e:
         if "allow_pickle" in str(e) or "Object arrays" in str(e):
-            raise InputError(f"{what} {path}: holds object (pickled) arrays, which are not read") from e
-        raise InputError(f"{what} {path}: not a readable .npz archive ({type(e).__name__}: {e})") from e
+            raise error(f"{what} {path}: holds object (pickled) arrays, which are not read") from e
+        raise error(f"{what} {path}: not a readable .npz archive ({type(e).__name__}: {e})") from e
 
 
-def read_npy(path: str | os.PathLike, what: str = "file", mmap: bool = False) -> np.ndarray:
-    """The array of the ``.npy`` at ``path``, without pickles; errors name the file."""
+def read_npy(path: str | os.PathLike, what: str = "file", mmap: bool = False,
+             error: type[InputError] = InputError) -> np.ndarray:
+    """The array of the ``.npy`` at ``path``, without pickles; errors (``error``) name the file."""
     path = Path(path)
-    _check_input_file(path, what)
+    _check_input_file(path, what, error)
     kind = sniff(path)
     if kind != "a .npy array":
-        raise InputError(f"{what} {path}: is {kind}, expected a .npy array")
+        raise error(f"{what} {path}: is {kind}, expected a .npy array")
     try:
         return np.load(path, mmap_mode="r" if mmap else None, allow_pickle=False)
     except (EOFError, OSError, ValueError) as e:
         if "allow_pickle" in str(e) or "Object arrays" in str(e):
-            raise InputError(f"{what} {path}: holds an object (pickled) array, which is not read") from e
-        raise InputError(f"{what} {path}: not a readable .npy array ({type(e).__name__}: {e})") from e
+            raise error(f"{what} {path}: holds an object (pickled) array, which is not read") from e
+        raise error(f"{what} {path}: not a readable .npy array ({type(e).__name__}: {e})") from e

@@ -1,10 +1,12 @@
 """`nerfrpn data ...`: make the synthetic dataset, validate a dataset on disk, merge datasets.
 
   nerfrpn data synth --out OUT --num-scenes N --seed S --max-res R [--images] [--preview] [--corrupt SPEC]
-  nerfrpn data validate --root DIR --split-file F [--density MODE]
+  nerfrpn data validate --data-root DIR --split-file F [--density MODE] [--json]
   nerfrpn data merge --out OUT --source DIR[,prefix=P][,split=S][,repeat=K] [--source ...] [--copy]
 
-Heavy imports (numpy, jax, trimesh) happen inside the run functions.
+`synth` and `merge` write their folder whole or not at all (staged beside it, then renamed),
+and refuse a non-empty --out unless --overwrite (which replaces it entirely). `validate` exits 1
+when it finds errors or an empty split. Heavy imports happen inside the run functions.
 """
 
 from __future__ import annotations
@@ -12,6 +14,11 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+
+from nerfrpn_jax import argtypes
+from nerfrpn_jax.data.density import DENSITY_MODES
+
+OVERWRITE_HELP = "replace a non-empty --out entirely (nothing of the old content is kept)"
 
 
 def register(subparsers) -> None:
@@ -30,12 +37,15 @@ def register(subparsers) -> None:
             "OUT/synth_split.npz; with --images posed RGB/depth images and transforms.json "
             "under OUT/nerf/<scene>/; with --preview OUT/preview/<scene>.png."
         ),
+        epilog="example:\n  nerfrpn data synth --out data/synth --num-scenes 8 --seed 0 --max-res 64 --images",
     )
-    synth.add_argument("--out", required=True, help="output directory")
-    synth.add_argument("--num-scenes", type=int, required=True, help="number of rooms")
-    synth.add_argument("--seed", type=int, default=0, help="dataset seed (default 0)")
+    synth.add_argument("--out", required=True, help="output directory (new or empty, see --overwrite)")
+    synth.add_argument("--overwrite", action="store_true", help=OVERWRITE_HELP)
+    synth.add_argument("--num-scenes", type=argtypes.positive_int, required=True, help="number of rooms")
+    synth.add_argument("--seed", type=argtypes.count, default=0, help="dataset seed (default 0)")
     synth.add_argument(
-        "--max-res", type=int, default=64, help="voxels along each grid's longest side (default 64)"
+        "--max-res", type=argtypes.int_range(16, 1024), default=64,
+        help="voxels along each grid's longest side (default 64)"
     )
     synth.add_argument("--images", action="store_true", help="also render posed images for NeRF fitting")
     synth.add_argument("--preview", action="store_true", help="also write a preview PNG per scene")
@@ -44,22 +54,22 @@ def register(subparsers) -> None:
         help="NeRF-like corruption of the grids: 'nerf' (default when the flag has no value), 'none', "
              "or name=value pairs such as 'blur=1.0,floaters=20,hollow=2,noise=0.03'",
     )
-    synth.add_argument("--views-general", type=int, default=100, help="general views per room (default 100)")
+    synth.add_argument("--views-general", type=argtypes.positive_int, default=100, help="general views per room (default 100)")
     synth.add_argument(
-        "--views-per-object", type=int, default=4, help="close-up views per object (default 4)"
+        "--views-per-object", type=argtypes.count, default=4, help="close-up views per object (default 4)"
     )
     synth.add_argument(
-        "--image-size", type=int, default=128, help="image width = height in pixels (default 128)"
+        "--image-size", type=argtypes.int_range(8, 4096), default=128, help="image width = height in pixels (default 128)"
     )
     synth.add_argument(
-        "--fov", type=float, default=70.0, help="horizontal field of view in degrees (default 70)"
+        "--fov", type=argtypes.float_range(1.0, 179.0), default=70.0, help="horizontal field of view in degrees (default 70)"
     )
     synth.add_argument(
-        "--test-every", type=int, default=8, help="hold out every n-th general view (default 8; 0: none)"
+        "--test-every", type=argtypes.count, default=8, help="hold out every n-th general view (default 8; 0: none)"
     )
     synth.add_argument("--no-depth", action="store_true", help="do not write depth PNGs")
     synth.add_argument(
-        "--workers", type=int, default=1, help="worker processes (default 1; output is identical)"
+        "--workers", type=argtypes.positive_int, default=1, help="worker processes (default 1; output is identical)"
     )
     synth.add_argument("--quiet", action="store_true", help="no progress bar")
     synth.set_defaults(func=run_synth)
@@ -67,18 +77,18 @@ def register(subparsers) -> None:
     validate = sub.add_parser(
         "validate",
         help="check a dataset in the released layout",
-        description="Load every scene of a split and check shapes, boxes and densities; exit 1 on bad data.",
+        description="Load every scene of a split and check shapes, boxes and densities; exit 1 when "
+                    "it finds errors or a split with no scenes.",
+        epilog="example:\n  nerfrpn data validate --data-root data/synth --split-file synth_split.npz",
     )
-    validate.add_argument("--root", required=True, help="dataset directory (features/, obb/, ...)")
+    validate.add_argument("--data-root", "--root", dest="data_root", required=True,
+                          help="dataset directory (features/, obb/, ...)")
     validate.add_argument(
         "--split-file", required=True, help="split .npz (train_scenes, val_scenes, test_scenes)"
     )
-    validate.add_argument(
-        "--density",
-        default=None,
-        help="density convention (alpha, ngp_exp, relu, sigma); default: as recorded",
-    )
-    validate.add_argument("--json", action="store_true", help="print the full summary as JSON")
+    validate.add_argument("--density", default=None, choices=DENSITY_MODES,
+                          help="density convention; default: as recorded")
+    validate.add_argument("--json", action="store_true", help="print the full summary as JSON (only JSON)")
     validate.add_argument("--quiet", action="store_true", help="no progress bar")
     validate.set_defaults(func=run_validate)
 
@@ -90,8 +100,11 @@ def register(subparsers) -> None:
             "prefixed names and write OUT/merged_split.npz; a source's repeat=K lists its train "
             "scenes K times (oversampling)."
         ),
+        epilog="example:\n  nerfrpn data merge --out data/mixed --source data/synth,prefix=o_ "
+               "--source data/nerf_sampled,prefix=n_,repeat=4",
     )
-    merge.add_argument("--out", required=True, help="output directory (new or empty)")
+    merge.add_argument("--out", required=True, help="output directory (new or empty, see --overwrite)")
+    merge.add_argument("--overwrite", action="store_true", help=OVERWRITE_HELP)
     merge.add_argument(
         "--source", action="append", required=True, metavar="DIR[,key=value...]",
         help="a dataset; keys: prefix=P (name prefix), split_file=F, split=train|val|test (all its "
@@ -102,9 +115,11 @@ def register(subparsers) -> None:
 
 
 def run_synth(args: argparse.Namespace) -> int:
+    from nerfrpn_jax import files
     from nerfrpn_jax.data.synth.corruption import parse_corruption
     from nerfrpn_jax.data.synth.generate import SynthConfig, generate_dataset
     from nerfrpn_jax.data.synth.transforms import ViewConfig
+    from nerfrpn_jax.errors import InputError
 
     try:
         parse_corruption(args.corrupt)
@@ -117,9 +132,9 @@ def run_synth(args: argparse.Namespace) -> int:
             preview=args.preview, corrupt=args.corrupt, views=views,
         )
     except ValueError as e:
-        print(f"nerfrpn data synth: {e}", file=sys.stderr)
-        return 2
-    meta = generate_dataset(args.out, config, workers=args.workers, progress=not args.quiet)
+        raise InputError(str(e)) from e
+    with files.staged_dir(args.out, overwrite=args.overwrite) as staging:
+        meta = generate_dataset(staging, config, workers=args.workers, progress=not args.quiet)
     seconds = [s["grid_seconds"] for s in meta["scenes"]]
     n = len(meta["scenes"])
     print(
@@ -130,50 +145,59 @@ def run_synth(args: argparse.Namespace) -> int:
     return 0
 
 
-def run_validate(args: argparse.Namespace) -> int:
-    from nerfrpn_jax.data.layout import DatasetError
-    from nerfrpn_jax.data.validate import validate_dataset
-
-    try:
-        summary = validate_dataset(args.root, args.split_file, density=args.density, progress=not args.quiet)
-    except (DatasetError, ValueError) as e:
-        print(f"nerfrpn data validate: {e}", file=sys.stderr)
-        return 1
-    if args.json:
-        print(json.dumps(summary, indent=1, default=str))
-    else:
-        print(f"root {summary['root']}, split {summary['split_file']}")
-        print(f"scenes per split {summary['scenes']}, loaded {summary.get('loaded', 0)}")
-        print(f"boxes {summary['n_boxes']} ({summary.get('boxes_per_scene', 0):.1f} per scene)")
-        print(f"resolutions {summary['resolutions']}, density modes {summary['density_modes']}")
-        for key in ("mean_alpha", "occupied_fraction"):
-            if key in summary:
-                print(f"{key} {summary[key]:.4f}")
-        for name, message in summary["warnings"].items():
-            print(f"warning: {name}: {message}")
+def validation_problems(summary: dict) -> list[str]:
+    """The errors of a `validate_dataset` summary, one line each (a split file listing no
+    scene at all is one; a single empty split is only a warning)."""
     problems = []
     for split, names in summary["missing"].items():
         problems += [f"{split}: {n}: no features file" for n in names]
     problems += [f"{n}: in more than one split" for n in summary["duplicates"]]
     problems += [f"{n}: {message}" for n, message in summary["errors"].items()]
-    if not summary.get("ok", not problems):
-        for p in problems or ["dataset not ok (see the summary)"]:
+    if not sum(summary["scenes"].values()):
+        problems.append(f"{summary['split_file']}: lists no scenes in any split")
+    return problems
+
+
+def run_validate(args: argparse.Namespace) -> int:
+    from nerfrpn_jax.data.validate import validate_dataset
+    from nerfrpn_jax.files import json_value
+
+    summary = validate_dataset(args.data_root, args.split_file, density=args.density, progress=not args.quiet)
+    problems = validation_problems(summary)
+    if args.json:
+        print(json.dumps(json_value({**summary, "problems": problems}), indent=1, default=str, allow_nan=False))
+        return 1 if problems else 0
+    print(f"root {summary['root']}, split {summary['split_file']}")
+    print(f"scenes per split {summary['scenes']}, loaded {summary.get('loaded', 0)}")
+    print(f"boxes {summary['n_boxes']} ({summary.get('boxes_per_scene', 0):.1f} per scene)")
+    print(f"resolutions {summary['resolutions']}, density modes {summary['density_modes']}")
+    for key in ("mean_alpha", "occupied_fraction"):
+        if key in summary:
+            print(f"{key} {summary[key]:.4f}")
+    for name, message in summary["warnings"].items():
+        print(f"warning: {name}: {message}")
+    for split, count in summary["scenes"].items():
+        if not count and sum(summary["scenes"].values()):
+            print(f"warning: split {split} has no scenes")
+    if problems:
+        for p in problems:
             print(f"error: {p}", file=sys.stderr)
+        print(f"not ok: {len(problems)} problem(s)", file=sys.stderr)
         return 1
     print("ok")
     return 0
 
 
 def run_merge(args: argparse.Namespace) -> int:
-    from nerfrpn_jax.data.layout import DatasetError
+    from nerfrpn_jax import files
     from nerfrpn_jax.data.merge import merge_datasets, parse_source
 
-    try:
-        summary = merge_datasets(args.out, [parse_source(s) for s in args.source], copy=args.copy)
-    except (DatasetError, ValueError) as e:
-        print(f"nerfrpn data merge: {e}", file=sys.stderr)
-        return 1
+    sources = [parse_source(s) for s in args.source]
+    files.check_output_dir(args.out, overwrite=args.overwrite)
+    with files.staged_dir(args.out, overwrite=args.overwrite) as staging:
+        summary = merge_datasets(staging, sources, copy=args.copy)
     for source in summary["sources"]:
         print(f"{source['root']}: {source['scenes']} (train x{source['repeat']})")
-    print(f"wrote {summary['split_file']}: scenes per split {summary['scenes']}")
+    split_file = summary["split_file"].replace(str(staging), str(args.out))
+    print(f"wrote {split_file}: scenes per split {summary['scenes']}")
     return 0

@@ -26,7 +26,6 @@ Every problem raises `DatasetError` (a ValueError) naming the file and key.
 from __future__ import annotations
 
 import dataclasses
-import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -34,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from nerfrpn_jax import files
+from nerfrpn_jax.errors import InputError, MissingInputError
 from nerfrpn_jax.boxes import AABB_DIM, BOX_DIM, GridFrame, axis_aligned_hull, validate_boxes
 from nerfrpn_jax.data.density import DENSITY_MODES, check_density_mode, density_to_alpha
 
@@ -50,11 +50,11 @@ CENTRE_TOLERANCE_VOXELS = 1e-3
 RGB_TOLERANCE = 1e-3
 
 
-class DatasetError(ValueError):
+class DatasetError(InputError):
     """A dataset file is missing, malformed or inconsistent (the message names it)."""
 
 
-class MissingFileError(DatasetError, FileNotFoundError):
+class MissingFileError(DatasetError, MissingInputError):
     """A file the layout requires does not exist."""
 
 
@@ -255,21 +255,8 @@ def load_split(path, *, allow_pickle: bool = False) -> dict[str, list[str]]:
     path = Path(path)
     if not path.is_file():
         raise MissingFileError(f"{path}: split file not found")
-    try:
-        with np.load(path, allow_pickle=allow_pickle) as data:
-            missing = [k for k in SPLIT_KEYS if k not in data.files]
-            if missing:
-                raise DatasetError(
-                    f"{path}: split file lacks key(s) {', '.join(missing)}; "
-                    f"found {', '.join(data.files) or 'none'}"
-                )
-            return {s: _names(data[k], path, k) for s, k in zip(SPLITS, SPLIT_KEYS)}
-    except DatasetError:
-        raise
-    except ValueError as e:  # object arrays without allow_pickle, or not an npz at all
-        raise DatasetError(f"{path}: cannot read split file ({e})") from e
-    except (OSError, EOFError) as e:
-        raise DatasetError(f"{path}: cannot read split file ({e})") from e
+    data = files.read_npz(path, "split file", required=SPLIT_KEYS, error=DatasetError, allow_pickle=allow_pickle)
+    return {s: _names(data[k], path, k) for s, k in zip(SPLITS, SPLIT_KEYS)}
 
 
 def _names(array: np.ndarray, path: Path, key: str) -> list[str]:
@@ -312,11 +299,7 @@ def load_features(path, *, density: str | None = None, delta: float = 0.01) -> L
     fpath = Path(path)
     if not fpath.is_file():
         raise MissingFileError(f"{fpath}: features file not found")
-    try:
-        with np.load(fpath, allow_pickle=False) as data:
-            arrays = {k: data[k] for k in data.files}
-    except (ValueError, OSError, EOFError) as e:
-        raise DatasetError(f"{fpath}: cannot read features file ({e})") from e
+    arrays = files.read_npz(fpath, "features file", error=DatasetError)
 
     missing = [k for k in ("rgbsigma", "bbox_min", "bbox_max") if k not in arrays]
     if missing:
@@ -470,10 +453,7 @@ def _load_npy(path: Path, required: bool) -> np.ndarray | None:
         if required:
             raise MissingFileError(f"{path}: box file not found")
         return None
-    try:
-        return np.load(path, allow_pickle=False)
-    except (ValueError, OSError, EOFError) as e:
-        raise DatasetError(f"{path}: cannot read box file ({e})") from e
+    return files.read_npy(path, "box file", error=DatasetError)
 
 
 def _check_boxes(boxes, resolution, where: str) -> np.ndarray:
@@ -520,10 +500,7 @@ def _check_aabb(aabb: np.ndarray, n_boxes: int, path: Path) -> np.ndarray:
 def _load_labels(path: Path, n_boxes: int) -> list[str] | None:
     if not path.is_file():
         return None
-    try:
-        labels = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise DatasetError(f"{path}: cannot read labels ({e})") from e
+    labels = files.read_json(path, "labels file", error=DatasetError)
     if not isinstance(labels, list) or not all(isinstance(c, str) for c in labels):
         raise DatasetError(f"{path}: labels must be a JSON list of category names")
     if len(labels) != n_boxes:

@@ -48,11 +48,11 @@ class MergeSource:
 
     def __post_init__(self):
         if self.split and self.split not in layout.SPLITS:
-            raise ValueError(f"merge source {self.root}: split must be one of {layout.SPLITS}, found {self.split!r}")
+            raise layout.DatasetError(f"merge source {self.root}: split must be one of {layout.SPLITS}, found {self.split!r}")
         if self.split and self.split_file:
-            raise ValueError(f"merge source {self.root}: give split or split_file, not both")
+            raise layout.DatasetError(f"merge source {self.root}: give split or split_file, not both")
         if int(self.repeat) < 1:
-            raise ValueError(f"merge source {self.root}: repeat must be >= 1, found {self.repeat}")
+            raise layout.DatasetError(f"merge source {self.root}: repeat must be >= 1, found {self.repeat}")
 
     def splits(self) -> dict[str, list[str]]:
         """Scene names per split (train, val, test) of this source."""
@@ -62,16 +62,16 @@ class MergeSource:
 
 
 def parse_source(spec: str) -> MergeSource:
-    """``DIR[,key=value...]`` -> `MergeSource` (module doc). Raises ValueError naming the bad part."""
+    """``DIR[,key=value...]`` -> `MergeSource` (module doc). Raises DatasetError naming the bad part."""
     root, *options = spec.split(",")
     if not root:
-        raise ValueError(f"--source {spec!r}: no directory")
+        raise layout.DatasetError(f"--source {spec!r}: no directory")
     kwargs = {}
     fields = {f.name for f in dataclasses.fields(MergeSource)} - {"root"}
     for option in options:
         key, sep, value = option.partition("=")
         if not sep or key not in fields:
-            raise ValueError(f"--source {spec!r}: expected key=value with key in {sorted(fields)}, found {option!r}")
+            raise layout.DatasetError(f"--source {spec!r}: expected key=value with key in {sorted(fields)}, found {option!r}")
         kwargs[key] = int(value) if key == "repeat" else value
     return MergeSource(root, **kwargs)
 

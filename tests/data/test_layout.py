@@ -280,12 +280,12 @@ def test_inconsistent_aabb_and_labels(good_scene):
     (good_scene / "labels" / "s.json").write_text('{"a": 1}')
     expect_error(good_scene, ["JSON list"], "s.json")
     (good_scene / "labels" / "s.json").write_text("[")
-    expect_error(good_scene, ["cannot read labels"], "s.json")
+    expect_error(good_scene, ["labels file", "invalid JSON"], "s.json")
 
 
 def test_corrupt_features_file(good_scene):
     (good_scene / "features" / "s.npz").write_bytes(b"not a zip file")
-    expect_error(good_scene, ["cannot read features file"], "s.npz")
+    expect_error(good_scene, ["features file", "expected a .npz archive"], "s.npz")
 
 
 def test_save_scene_rejects_bad_input(tmp_path):
@@ -329,7 +329,7 @@ def test_split_round_trip_and_errors(tmp_path):
         layout.load_split(tmp_path / "nope.npz")
     objects = np.array(["a", None], dtype=object)
     np.savez(tmp_path / "obj.npz", train_scenes=objects, val_scenes=[], test_scenes=[])
-    with pytest.raises(DatasetError, match=r"obj\.npz: cannot read split file"):
+    with pytest.raises(DatasetError, match=r"obj\.npz: holds object"):
         layout.load_split(tmp_path / "obj.npz")
     # bytes names (as some released splits store them) decode to str.
     np.savez(

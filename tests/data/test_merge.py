@@ -51,4 +51,17 @@ def test_merge_cli(tmp_path, capsys):
     assert cli.main(["data", "merge", "--out", str(tmp_path / "m"), "--source", f"{a},prefix=x_", "--copy"]) == 0
     assert "scenes per split {'train': 1, 'val': 0, 'test': 1}" in capsys.readouterr().out
     assert not (tmp_path / "m" / "features" / "x_s0.npz").is_symlink()
-    assert cli.main(["data", "merge", "--out", str(tmp_path / "n"), "--source", str(tmp_path / "nothing")]) == 1
+    assert cli.main(["data", "merge", "--out", str(tmp_path / "n"), "--source", str(tmp_path / "nothing")]) == 2
+
+
+def test_merge_cli_refuses_a_used_out_and_overwrite_replaces_it(tmp_path, capsys):
+    a = _dataset(tmp_path / "a", ["s0", "s1"], split=(["s0"], [], ["s1"]))
+    out = tmp_path / "m"
+    out.mkdir()
+    (out / "stale.txt").write_text("from another run")
+    args = ["data", "merge", "--out", str(out), "--source", f"{a},prefix=x_"]
+    assert cli.main(args) == 2
+    assert "not empty" in capsys.readouterr().err and (out / "stale.txt").exists()
+    assert cli.main([*args, "--overwrite"]) == 0
+    assert not (out / "stale.txt").exists() and (out / "merged_split.npz").is_file()
+    assert str(out / "merged_split.npz") in capsys.readouterr().out
