@@ -15,7 +15,14 @@ common cause of near-zero AP on the released data):
 
 `density_to_alpha` is the host-side version that also rejects values a mode cannot
 produce (naming the file they came from); `density_to_alpha_jnp` is the jit-able twin
-without checks. Both evaluate ``1 - exp(-x)`` as ``-expm1(-x)`` on a clipped exponent,
+without checks.
+
+Plausibility (`check_plausible`, used when a file records no mode and the user names one):
+an indoor scene is mostly free space with some opaque surfaces, so its alpha grid should
+have some voxels with alpha > 0.5 and at most `MAX_OPAQUE_FRACTION` of them. When the chosen
+mode fails that and another mode passes it (e.g. alpha values in [0, 1] read as 'ngp_exp'
+give alpha <= 0.027 everywhere), the read stops with a message naming the modes that fit;
+when no mode passes (an empty or solid grid), it only warns. Both evaluate ``1 - exp(-x)`` as ``-expm1(-x)`` on a clipped exponent,
 so huge inputs give alpha = 1 with no overflow, warning or inf.
 """
 
@@ -25,6 +32,9 @@ import jax.numpy as jnp
 import numpy as np
 
 DENSITY_MODES = ("alpha", "ngp_exp", "relu", "sigma")
+# Indoor rooms are mostly free space with some opaque surfaces; outside (0, this] fraction
+# of voxels with alpha > 0.5 the density convention is probably wrong.
+MAX_OPAQUE_FRACTION = 0.5
 
 # exp(_MAX_EXPONENT) / 100 ~ 1e11 already gives alpha == 1 exactly in float64, and
 # exp(60) is far from float32/float64 overflow.
@@ -120,3 +130,57 @@ def density_to_alpha_jnp(values, mode: str, *, delta: float = 0.01):
     else:  # relu
         optical_depth = jnp.maximum(values, 0.0) / _ACTIVATED_SCALE
     return jnp.clip(-jnp.expm1(-optical_depth), 0.0, 1.0)
+
+
+def implausibility(alpha: np.ndarray, mode: str) -> str | None:
+    """Why an alpha grid does not look like an indoor scene read with ``mode``, or None."""
+    alpha = np.asarray(alpha)
+    if alpha.size == 0:
+        return None
+    opaque = float((alpha > 0.5).mean())
+    if opaque == 0.0:
+        return (f"no voxel has alpha > 0.5 (max {float(alpha.max()):.3g}) with density mode {mode!r}: "
+                "the scene looks empty")
+    if opaque > MAX_OPAQUE_FRACTION:
+        return f"{opaque:.0%} of the voxels have alpha > 0.5 with density mode {mode!r}: the scene looks solid"
+    return None
+
+
+def modes_that_fit(values, *, delta: float = 0.01) -> list[str]:
+    """The modes under which ``values`` are possible and give a plausible alpha grid."""
+    fits = []
+    for mode in DENSITY_MODES:
+        try:
+            alpha = density_to_alpha(values, mode, delta=delta)
+        except ValueError:
+            continue
+        if implausibility(alpha, mode) is None:
+            fits.append(mode)
+    return fits
+
+
+def check_plausible(values, alpha: np.ndarray, mode: str, *, delta: float = 0.01, source: str = "") -> str | None:
+    """Stops a read whose ``mode`` makes an implausible scene when another mode fits.
+
+    Args:
+      values: the raw density channel; alpha: ``density_to_alpha(values, mode)``.
+
+    Returns:
+      None when plausible; a warning when no mode fits either (an empty or solid grid).
+
+    Raises:
+      ValueError: naming ``source``, what ``mode`` gives, and the modes that fit.
+    """
+    problem = implausibility(alpha, mode)
+    if problem is None:
+        return None
+    where = f"{source}: " if source else ""
+    others = [m for m in modes_that_fit(values, delta=delta) if m != mode]
+    values = np.asarray(values)
+    if others:
+        raise ValueError(
+            f"{where}{problem} (raw values in [{values.min():.4g}, {values.max():.4g}]); the file records "
+            f"no density mode and these values fit {', '.join(repr(m) for m in others)}: pass "
+            f"--density {others[0]}"
+        )
+    return f"{where}{problem}; no density mode makes it look like a room: check the file"

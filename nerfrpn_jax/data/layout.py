@@ -26,6 +26,7 @@ Every problem raises `DatasetError` (a ValueError) naming the file and key.
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -35,7 +36,7 @@ import numpy as np
 from nerfrpn_jax import files
 from nerfrpn_jax.errors import InputError, MissingInputError
 from nerfrpn_jax.boxes import AABB_DIM, BOX_DIM, GridFrame, axis_aligned_hull, validate_boxes
-from nerfrpn_jax.data.density import DENSITY_MODES, check_density_mode, density_to_alpha
+from nerfrpn_jax.data.density import DENSITY_MODES, check_density_mode, check_plausible, density_to_alpha
 
 FEATURES_DIR, OBB_DIR, AABB_DIR, LABELS_DIR = "features", "obb", "aabb", "labels"
 SPLITS = ("train", "val", "test")
@@ -56,6 +57,10 @@ class DatasetError(InputError):
 
 class MissingFileError(DatasetError, MissingInputError):
     """A file the layout requires does not exist."""
+
+
+class DensityWarning(UserWarning):
+    """A grid read with a density mode under which no mode makes it look like a room."""
 
 
 @dataclasses.dataclass
@@ -319,6 +324,10 @@ def load_features(path, *, density: str | None = None, delta: float = 0.01) -> L
     rgb = _check_rgb(grid[..., :3], f"{fpath}: key rgbsigma")
     try:
         alpha = density_to_alpha(grid[..., 3], mode, delta=delta, source=f"{fpath}: key rgbsigma")
+        if arrays.get("density_mode") is None:
+            warning = check_plausible(grid[..., 3], alpha, mode, delta=delta, source=f"{fpath}: key rgbsigma")
+            if warning:
+                warnings.warn(warning, DensityWarning, stacklevel=2)
     except ValueError as e:
         raise DatasetError(str(e)) from e
     extras = {k: v for k, v in arrays.items() if k not in RESERVED_KEYS}

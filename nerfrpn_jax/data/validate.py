@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from nerfrpn_jax.data.density import implausibility
 from nerfrpn_jax.data.layout import (
     FEATURES_DIR,
     SPLITS,
@@ -21,31 +22,10 @@ from nerfrpn_jax.data.layout import (
     load_split,
 )
 
-# Indoor rooms are mostly free space with some opaque surfaces; outside these bounds the
-# density convention is probably wrong.
-MAX_OPAQUE_FRACTION = 0.5
-
-
 def density_warning(alpha: np.ndarray, mode: str) -> str | None:
-    """A hint that the density mode may be wrong for a scene, or None.
-
-    Warns when no voxel has alpha > 0.5 (e.g. alpha data read as 'ngp_exp' gives alpha <=
-    0.027 everywhere) or when more than `MAX_OPAQUE_FRACTION` of the voxels do.
-    """
-    if alpha.size == 0:
-        return None
-    opaque = float((alpha > 0.5).mean())
-    if opaque == 0.0:
-        return (
-            f"no voxel has alpha > 0.5 (max {float(alpha.max()):.3g}) with density mode {mode!r}: "
-            "the scene looks empty; check the density mode"
-        )
-    if opaque > MAX_OPAQUE_FRACTION:
-        return (
-            f"{opaque:.0%} of the voxels have alpha > 0.5 with density mode {mode!r}: the scene "
-            "looks solid; check the density mode"
-        )
-    return None
+    """A hint that the density mode may be wrong for a scene (`density.implausibility`), or None."""
+    problem = implausibility(alpha, mode)
+    return None if problem is None else f"{problem}; check the density mode"
 
 
 def validate_dataset(root, split_file, *, density: str | None = None, progress: bool = True) -> dict:

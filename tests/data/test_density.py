@@ -129,3 +129,23 @@ def test_raw_modes_are_monotone_and_bounded(values, mode):
     assert (np.diff(alpha) >= 0).all()
     expected = np.array([oracle(v, mode) for v in values])
     np.testing.assert_allclose(alpha, expected, rtol=1e-6, atol=1e-7)
+
+
+def test_plausibility_names_the_mode_that_fits():
+    from nerfrpn_jax.data.density import check_plausible, modes_that_fit
+
+    rng = np.random.default_rng(0)
+    alpha_values = (rng.uniform(0, 1, (16, 16, 8)) < 0.1).astype(np.float32)  # 10 % opaque
+    assert "alpha" in modes_that_fit(alpha_values) and "ngp_exp" not in modes_that_fit(alpha_values)
+    as_exp = density_to_alpha(alpha_values, "ngp_exp")
+    assert as_exp.max() < 0.03
+    with pytest.raises(ValueError, match=r"f\.npz: no voxel has alpha > 0\.5.*pass --density alpha"):
+        check_plausible(alpha_values, as_exp, "ngp_exp", source="f.npz")
+    assert check_plausible(alpha_values, density_to_alpha(alpha_values, "alpha"), "alpha") is None
+    # Raw instant-ngp densities (log scale, negative in free space) fit ngp_exp, not alpha / sigma.
+    raw = np.where(alpha_values > 0, 8.0, -6.0).astype(np.float32)
+    assert modes_that_fit(raw) == ["ngp_exp"]
+    # An empty grid fits no mode: a warning, not an error.
+    empty = np.zeros((8, 8, 8), np.float32)
+    warning = check_plausible(empty, density_to_alpha(empty, "alpha"), "alpha", source="e.npz")
+    assert warning.startswith("e.npz: no voxel") and "no density mode" in warning

@@ -378,8 +378,14 @@ def test_density_warning_flags_a_wrong_mode(tmp_path):
     split = layout.save_split(tmp_path / "s_split.npz", ["r"], [], [])
     right = validate.validate_dataset(tmp_path, split, density="alpha", progress=False)
     assert right["ok"] and right["warnings"] == {}
+    # The file records no mode, so reading it as ngp_exp (alpha <= 0.027 everywhere) stops and
+    # names the mode that fits; a mode recorded in the file is trusted and only warned about.
     wrong = validate.validate_dataset(tmp_path, split, density="ngp_exp", progress=False)
-    assert wrong["ok"] and "looks empty" in wrong["warnings"]["r"] and "'ngp_exp'" in wrong["warnings"]["r"]
+    assert not wrong["ok"] and "looks empty" in wrong["errors"]["r"] and "pass --density alpha" in wrong["errors"]["r"]
+    np.savez(tmp_path / "features" / "r.npz", rgbsigma=grid, bbox_min=BBOX_MIN, bbox_max=BBOX_MAX,
+             density_mode="ngp_exp")
+    recorded = validate.validate_dataset(tmp_path, split, progress=False)
+    assert recorded["ok"] and "looks empty" in recorded["warnings"]["r"] and "'ngp_exp'" in recorded["warnings"]["r"]
     assert validate.density_warning(np.ones((4, 4)), "relu").endswith("check the density mode")
 
 
