@@ -1,0 +1,78 @@
+"""The second-stage head (paper supplement, Fig. "Binary Classification Network").
+
+Input: RoI features pooled to ``(..., S, S, S, C)`` (`roi_align`, S = 3), bins along the RoI's
+(w, l, h) axes. Optionally ``num_convs`` (paper: 0 or 2) x (conv 3^3 SAME, ``conv_width``
+channels, + ReLU); then flatten and three linear outputs:
+
+* ``logits`` (..., 2): objectness, softmax over (non-object, object);
+* ``deltas`` (..., 7): box refinement in the RoI's frame (`roi_coder`, paper eq. 7);
+* ``category_logits`` (..., K + 1), only when ``num_categories`` K > 0: softmax over
+  background (index 0) and the K object categories (1..K).
+
+Initialisation as Detectron's box head predictors: objectness and category kernels N(0, 0.01),
+delta kernel N(0, 0.001), biases 0, so a fresh head predicts the RoIs themselves.
+"""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from nerfrpn_jax.models.conv3d import Conv3D
+from nerfrpn_jax.models.roi_coder import NUM_DELTAS
+
+
+class RCNNHead(nn.Module):
+    """Objectness, RoI-frame box deltas and optional categories from pooled RoI features.
+
+    Attributes:
+      num_convs: 3^3 conv + ReLU layers before flattening (paper: optional 2).
+      conv_width: their channels (None: the input's C).
+      num_categories: K object categories (0: no category output).
+      lowering, mixed_precision: passed to every `Conv3D`.
+    """
+
+    num_convs: int = 0
+    conv_width: int | None = None
+    num_categories: int = 0
+    lowering: str = "auto"
+    mixed_precision: bool = False
+
+    @nn.compact
+    def __call__(self, pooled: jax.Array) -> dict:
+        if pooled.ndim < 4 or not pooled.shape[-4] == pooled.shape[-3] == pooled.shape[-2]:
+            raise ValueError(f"RCNNHead: expected pooled features (..., S, S, S, C), found "
+                             f"{tuple(pooled.shape)}")
+        lead = pooled.shape[:-4]
+        x = pooled.reshape((-1,) + pooled.shape[-4:])
+        width = self.conv_width or pooled.shape[-1]
+        for i in range(self.num_convs):
+            x = nn.relu(Conv3D(width, 3, name=f"conv_{i}", lowering=self.lowering,
+                               mixed_precision=self.mixed_precision)(x))
+        x = x.reshape((x.shape[0], -1))
+        zeros = nn.initializers.zeros_init()
+        out = {
+            "logits": nn.Dense(2, kernel_init=nn.initializers.normal(0.01), bias_init=zeros,
+                               name="objectness")(x),
+            "deltas": nn.Dense(NUM_DELTAS, kernel_init=nn.initializers.normal(0.001),
+                               bias_init=zeros, name="deltas")(x),
+        }
+        if self.num_categories > 0:
+            out["category_logits"] = nn.Dense(self.num_categories + 1,
+                                              kernel_init=nn.initializers.normal(0.01),
+                                              bias_init=zeros, name="category")(x)
+        return {k: v.reshape(lead + v.shape[-1:]) for k, v in out.items()}
+
+
+def objectness_scores(logits):
+    """Object probability from the 2-way logits: (..., 2) -> (...)."""
+    return jax.nn.softmax(logits, axis=-1)[..., 1]
+
+
+def category_predictions(category_logits):
+    """Best object category (background excluded) and its probability.
+
+    (..., K + 1) -> (category (...) int32 in 1..K, probability (...) under the full softmax)."""
+    probs = jax.nn.softmax(category_logits, axis=-1)[..., 1:]
+    return (jnp.argmax(probs, axis=-1) + 1).astype(jnp.int32), jnp.max(probs, axis=-1)

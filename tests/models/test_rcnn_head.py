@@ -1,0 +1,88 @@
+"""Second-stage head: output shapes, parameter counts, initial outputs, score helpers, and the
+stage-2 post-processing (threshold, NMS, refine vs re-score, categories) on hand-built outputs."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from nerfrpn_jax.models import rcnn_head as rh
+from nerfrpn_jax.models import rcnn_postprocess as rp
+from nerfrpn_jax.models import roi_coder
+
+
+def _count(params):
+    return sum(int(np.prod(p.shape)) for p in jax.tree.leaves(params))
+
+
+def test_shapes_and_parameter_counts():
+    x = jnp.ones((2, 5, 3, 3, 3, 4))
+    head = rh.RCNNHead(num_categories=3)
+    params = head.init(jax.random.PRNGKey(0), x)
+    out = head.apply(params, x)
+    assert {k: v.shape for k, v in out.items()} == {
+        "logits": (2, 5, 2), "deltas": (2, 5, 7), "category_logits": (2, 5, 4)}
+    # flatten 108 -> 2, 7 and 4 outputs with biases.
+    assert _count(params) == 109 * 2 + 109 * 7 + 109 * 4
+    # A fresh head: deltas ~ 0 (N(0, 0.001) kernel), objectness near 50/50.
+    assert float(jnp.max(jnp.abs(out["deltas"]))) < 0.05
+    head = rh.RCNNHead(num_convs=2, conv_width=8)
+    params = head.init(jax.random.PRNGKey(0), x)
+    out = head.apply(params, x)
+    assert set(out) == {"logits", "deltas"}
+    convs = (27 * 4 * 8 + 8) + (27 * 8 * 8 + 8)
+    assert _count(params) == convs + 217 * 2 + 217 * 7
+    with pytest.raises(ValueError, match=r"\(\.\.\., S, S, S, C\)"):
+        rh.RCNNHead().init(jax.random.PRNGKey(0), jnp.ones((5, 3, 2, 3, 4)))
+
+
+def test_score_helpers():
+    logits = np.array([[0.0, math.log(3.0)], [2.0, 2.0]], np.float32)
+    np.testing.assert_allclose(rh.objectness_scores(logits), [0.75, 0.5], rtol=1e-6)
+    cat = np.array([[5.0, 0.0, math.log(2.0)], [0.0, 1.0, 1.0]], np.float32)
+    labels, probs = rh.category_predictions(cat)
+    np.testing.assert_array_equal(labels, [2, 1])  # background excluded, ties: lowest index
+    p = np.exp(cat) / np.exp(cat).sum(-1, keepdims=True)
+    np.testing.assert_allclose(probs, [p[0, 2], p[1, 1]], rtol=1e-6)
+
+
+def _logits(p):
+    return [0.0, math.log(p / (1 - p))]
+
+
+def test_postprocess_threshold_nms_refine_and_categories():
+    rois = np.array([[[10.0, 10.0, 5.0, 4.0, 4.0, 4.0, 0.0],  # a 0.9
+                      [10.5, 10.0, 5.0, 4.0, 4.0, 4.0, 0.0],  # b 0.8 overlaps a: suppressed
+                      [30.0, 10.0, 5.0, 4.0, 4.0, 4.0, 0.3],  # c 0.4: below 0.5
+                      [50.0, 10.0, 5.0, 4.0, 4.0, 4.0, 0.0],  # d 0.95 but invalid
+                      [20.0, 30.0, 5.0, 6.0, 2.0, 4.0, 0.5]]], np.float32)  # e 0.6
+    valid = np.array([[True, True, True, False, True]])
+    logits = np.array([[_logits(p) for p in (0.9, 0.8, 0.4, 0.95, 0.6)]], np.float32)
+    deltas = np.zeros((1, 5, 7), np.float32)
+    deltas[0, 4] = [0.5, 0.0, 0.0, math.log(2.0), 0.0, 0.0, 0.01]
+    cat = np.zeros((1, 5, 4), np.float32)
+    cat[0, 0, 3] = 2.0
+    cat[0, 4, 1] = 1.0
+    cat[0, 4, 0] = 5.0  # background most likely, still labelled with the best object class
+    outputs = {"logits": logits, "deltas": deltas, "category_logits": cat}
+    out = jax.jit(lambda r, v, o: rp.rcnn_detections(r, v, o, max_output=4))(rois, valid, outputs)
+    out = jax.tree.map(lambda a: np.asarray(a[0]), out)
+    np.testing.assert_array_equal(out["valid"], [1, 1, 0, 0])
+    np.testing.assert_array_equal(out["roi_indices"][:2], [0, 4])
+    np.testing.assert_allclose(out["scores"], [0.9, 0.6, 0, 0], rtol=1e-5)
+    np.testing.assert_allclose(out["boxes"][0], rois[0, 0], atol=1e-5)
+    np.testing.assert_allclose(out["boxes"][1], roi_coder.decode(deltas[0, 4], rois[0, 4]),
+                               atol=1e-5)
+    assert out["boxes"][1, 3] == pytest.approx(12.0)
+    np.testing.assert_array_equal(out["categories"], [3, 1, 0, 0])
+    assert np.all(out["boxes"][2:] == 0)
+    # Re-scoring only: the RoIs themselves; lower threshold keeps c too; no categories.
+    out = rp.rcnn_detections(rois, valid, {"logits": logits, "deltas": deltas}, refine=False,
+                             score_threshold=0.3)
+    out = jax.tree.map(lambda a: np.asarray(a[0]), out)
+    assert "categories" not in out and out["boxes"].shape == (5, 7)
+    np.testing.assert_array_equal(out["roi_indices"][:3], [0, 4, 2])
+    np.testing.assert_allclose(out["boxes"][:3], rois[0, [0, 4, 2]], atol=1e-6)
+    np.testing.assert_array_equal(out["valid"], [1, 1, 1, 0, 0])
