@@ -31,8 +31,13 @@ import jax.numpy as jnp
 
 from nerfrpn_jax.boxes import rotated_iou_3d
 from nerfrpn_jax.models import roi_coder
-from nerfrpn_jax.models.anchor_targets import (IGNORE, NEGATIVE, POSITIVE, ensure_gt_rows,
-                                               sample_anchors)
+from nerfrpn_jax.models.anchor_targets import (
+    IGNORE,
+    NEGATIVE,
+    POSITIVE,
+    ensure_gt_rows,
+    sample_anchors,
+)
 
 PAPER_FG_IOU = 0.25
 BACKGROUND = 0  # category index of background

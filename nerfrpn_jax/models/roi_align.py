@@ -44,8 +44,9 @@ a time by a `lax.scan`; chunk the RoIs (``lax.map``) if that is still too much.
 from __future__ import annotations
 
 import functools
+import itertools
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -204,10 +205,10 @@ def _check_strides(strides, num_levels):
                          f"strides for {num_levels} levels")
     logs = [math.log2(s) if s > 0 else float("nan") for s in strides]
     if any(not (abs(v - round(v)) < 1e-6) for v in logs) or any(
-            round(b) - round(a) != 1 for a, b in zip(logs, logs[1:])):
+            round(b) - round(a) != 1 for a, b in itertools.pairwise(logs)):
         raise ValueError(f"roi_align: strides must be powers of two doubling per level, fine to "
                          f"coarse, found {strides}")
-    return strides, int(round(logs[0]))
+    return strides, round(logs[0])
 
 
 def roi_levels(rois, strides: Sequence[float], *, canonical_scale: float = CANONICAL_SCALE,
@@ -258,8 +259,8 @@ def multilevel_roi_align(features: Sequence, rois, strides: Sequence[float], *,
                              f"has {features[0].shape[-1]}")
     _check_rois(rois, "multilevel_roi_align")
     strides, _ = _check_strides(strides, len(features))
-    kw = dict(output_size=output_size, sampling_ratio=sampling_ratio, pool=pool, enlarge=enlarge,
-              scene_size=scene_size)
+    kw = {"output_size": output_size, "sampling_ratio": sampling_ratio, "pool": pool,
+          "enlarge": enlarge, "scene_size": scene_size}
     if level_mode == "all":
         return jnp.concatenate([roi_align_3d(f, rois, s, **kw) for f, s in zip(features, strides)],
                                axis=-1)

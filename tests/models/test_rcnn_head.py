@@ -20,8 +20,8 @@ def _count(params):
 def test_shapes_and_parameter_counts():
     x = jnp.ones((2, 5, 3, 3, 3, 4))
     head = rh.RCNNHead(num_categories=3)
-    params = head.init(jax.random.PRNGKey(0), x)
-    out = head.apply(params, x)
+    params = jax.jit(head.init)(jax.random.PRNGKey(0), x)
+    out = jax.jit(head.apply)(params, x)
     assert {k: v.shape for k, v in out.items()} == {
         "logits": (2, 5, 2), "deltas": (2, 5, 7), "category_logits": (2, 5, 4)}
     # flatten 108 -> 2, 7 and 4 outputs with biases.
@@ -29,8 +29,8 @@ def test_shapes_and_parameter_counts():
     # A fresh head: deltas ~ 0 (N(0, 0.001) kernel), objectness near 50/50.
     assert float(jnp.max(jnp.abs(out["deltas"]))) < 0.05
     head = rh.RCNNHead(num_convs=2, conv_width=8)
-    params = head.init(jax.random.PRNGKey(0), x)
-    out = head.apply(params, x)
+    params = jax.jit(head.init)(jax.random.PRNGKey(0), x)
+    out = jax.jit(head.apply)(params, x)
     assert set(out) == {"logits", "deltas"}
     convs = (27 * 4 * 8 + 8) + (27 * 8 * 8 + 8)
     assert _count(params) == convs + 217 * 2 + 217 * 7

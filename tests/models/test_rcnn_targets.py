@@ -1,7 +1,6 @@
 """Second-stage targets on hand-built scenes: matching thresholds, appended GT, balanced seeded
 sampling with static shapes, deltas, category targets with and without labels."""
 
-import math
 
 import jax
 import jax.numpy as jnp

@@ -64,7 +64,7 @@ def test_other_sizes_and_scene_size_match_loop():
     rng = np.random.default_rng(1)
     feats = rng.normal(size=(6, 9, 4, 3)).astype(np.float32)
     rois = _random_rois(rng, 6, (12, 18, 8))
-    kw = dict(output_size=2, sampling_ratio=3, enlarge=1.0)
+    kw = {"output_size": 2, "sampling_ratio": 3, "enlarge": 1.0}
     got = ra.roi_align_3d(feats, rois, 2, pool="avg", scene_size=(9, 18, 5), **kw)
     want = _oracle(feats, rois, 2, s=2, r=3, pool="avg", enlarge=1.0, scene_size=(9, 18, 5))
     np.testing.assert_allclose(got, want, atol=2e-5)
@@ -171,7 +171,7 @@ def test_multilevel_size_mode_reads_the_selected_level():
     strides = (2, 4, 8)
     feats = [rng.normal(size=(24 // s, 20 // s, 16 // s, 3)).astype(np.float32) for s in strides]
     rois = _random_rois(rng, 10, (24, 20, 16))
-    kw = dict(canonical_scale=8.0, canonical_level=2)
+    kw = {"canonical_scale": 8.0, "canonical_level": 2}
     level = np.asarray(ra.roi_levels(rois, strides, **kw))
     assert len(set(level.tolist())) > 1
     got = np.asarray(jax.jit(lambda f, b: ra.multilevel_roi_align(f, b, strides, **kw))(feats, rois))
