@@ -9,12 +9,18 @@ import numpy as np
 import pytest
 
 from nerfrpn_jax.models import rcnn_head as rh
+from nerfrpn_jax.models import rcnn_losses as rl
 from nerfrpn_jax.models import rcnn_postprocess as rp
-from nerfrpn_jax.models import roi_coder
+from nerfrpn_jax.models import roi_align, roi_coder
 
 
 def _count(params):
     return sum(int(np.prod(p.shape)) for p in jax.tree.leaves(params))
+
+
+def _random_params(shapes, seed=0):
+    rng = np.random.default_rng(seed)
+    return jax.tree.map(lambda s: jnp.asarray(rng.normal(0, 0.1, s.shape), jnp.float32), shapes)
 
 
 def test_shapes_and_parameter_counts():
@@ -29,7 +35,8 @@ def test_shapes_and_parameter_counts():
     # A fresh head: deltas ~ 0 (N(0, 0.001) kernel), objectness near 50/50.
     assert float(jnp.max(jnp.abs(out["deltas"]))) < 0.05
     head = rh.RCNNHead(num_convs=2, conv_width=8)
-    params = jax.jit(head.init)(jax.random.PRNGKey(0), x)
+    # Shapes only (the conv initialisers are slow to compile on the CPU); random values.
+    params = _random_params(jax.eval_shape(head.init, jax.random.PRNGKey(0), x))
     out = jax.jit(head.apply)(params, x)
     assert set(out) == {"logits", "deltas"}
     convs = (27 * 4 * 8 + 8) + (27 * 8 * 8 + 8)
@@ -86,3 +93,36 @@ def test_postprocess_threshold_nms_refine_and_categories():
     np.testing.assert_array_equal(out["roi_indices"][:3], [0, 4, 2])
     np.testing.assert_allclose(out["boxes"][:3], rois[0, [0, 4, 2]], atol=1e-6)
     np.testing.assert_array_equal(out["valid"], [1, 1, 1, 0, 0])
+
+
+def test_features_to_loss_gradients():
+    """Pyramid features -> rotated RoI align -> head (2 convs, categories) -> loss, jitted: the
+    gradient reaches the features (and only the cells the RoIs read) and every parameter."""
+    rng = np.random.default_rng(0)
+    feats = [jnp.asarray(rng.normal(size=(8, 6, 4, 4)), jnp.float32),
+             jnp.asarray(rng.normal(size=(4, 3, 2, 4)), jnp.float32)]
+    rois = jnp.asarray([[6.0, 6.0, 4.0, 4.0, 3.0, 3.0, 0.4], [20.0, 14.0, 8.0, 16.0, 12.0, 8.0, -1.0],
+                        [26.0, 20.0, 12.0, 3.0, 3.0, 3.0, 0.0], [9.0, 7.0, 5.0, 5.0, 5.0, 5.0, 2.0]])
+    head = rh.RCNNHead(num_convs=2, num_categories=3)
+    params = _random_params(jax.eval_shape(head.init, jax.random.PRNGKey(0), jnp.ones((4, 3, 3, 3, 4))))
+    targets = {"valid": jnp.array([[True, True, True, False]]),
+               "is_foreground": jnp.array([[True, False, True, False]]),
+               "deltas": jnp.asarray(rng.normal(0, 0.1, (1, 4, 7)), jnp.float32),
+               "categories": jnp.array([[2, 0, 3, 0]]),
+               "category_valid": jnp.array([[True, True, True, False]])}
+
+    def loss(params, feats):
+        pooled = roi_align.multilevel_roi_align(feats, rois, (4, 8), canonical_scale=8.0,
+                                                canonical_level=3)
+        out = jax.tree.map(lambda a: a[None], head.apply(params, pooled))
+        return rl.rcnn_loss(out, targets)[0]
+
+    g_params, g_feats = jax.jit(jax.grad(loss, argnums=(0, 1)))(params, feats)
+    for g in jax.tree.leaves((g_params, g_feats)):
+        assert np.all(np.isfinite(np.asarray(g)))
+    assert all(float(jnp.max(jnp.abs(g))) > 0 for g in jax.tree.leaves(g_params))
+    assert float(jnp.max(jnp.abs(g_feats[0]))) > 0 and float(jnp.max(jnp.abs(g_feats[1]))) > 0
+    # Fine level: RoI 0 reads x cells 0-2, RoI 2 cells 5-7, RoI 3 is not a valid sample (no
+    # gradient): x cells 3 and 4 get none.
+    assert float(jnp.max(jnp.abs(g_feats[0][3:5]))) == 0.0
+    assert float(jnp.max(jnp.abs(g_feats[0][5:]))) > 0.0
