@@ -37,8 +37,9 @@ RoIs under 80 voxels read stride 4, 80-160 stride 8, 160-320 stride 16, larger s
 
 Everything is pure jnp with static shapes: jit-able, vmap-able over RoIs or scenes,
 differentiable in the features (the gathers' transpose is a scatter-add). Memory is
-``O(N S^3 C)`` (times 8 for the corner gather): the ``r^3`` sub-samples are accumulated one at
-a time by a `lax.scan`; chunk the RoIs (``lax.map``) if that is still too much.
+``O(N S^3 C)``: the ``r^3`` sub-samples are accumulated one at a time by a `lax.scan`, the
+8 interpolation corners one at a time inside it; chunk the RoIs (``lax.map``) if that is still
+too much.
 """
 
 from __future__ import annotations
@@ -123,15 +124,18 @@ def _trilinear(flat, q, dims, offset, valid_cells):
       (N, P, C).
     """
     lo = jnp.floor(q)
-    frac = (q - lo)[..., None, :]  # (N, P, 1, 3)
-    idx = lo.astype(jnp.int32)[..., None, :] + _CORNERS  # (N, P, 8, 3)
-    weight = jnp.prod(jnp.where(_CORNERS == 1, frac, 1.0 - frac), axis=-1)  # (N, P, 8)
-    dims, valid_cells = dims[..., None, :], valid_cells[..., None, :]
-    inside = jnp.all((idx >= 0) & (idx < valid_cells), axis=-1)
-    idx = jnp.clip(idx, 0, dims - 1)
-    row = offset[..., None] + (idx[..., 0] * dims[..., 1] + idx[..., 1]) * dims[..., 2] + idx[..., 2]
-    weight = jnp.where(inside, weight, 0.0).astype(flat.dtype)
-    return jnp.einsum("npk,npkc->npc", weight, flat[row])
+    frac = q - lo
+    lo = lo.astype(jnp.int32)
+    out = None
+    for bits in _CORNERS:  # one (N, P, C) gather per corner
+        idx = lo + bits
+        weight = jnp.prod(jnp.where(bits == 1, frac, 1.0 - frac), axis=-1)  # (N, P)
+        inside = jnp.all((idx >= 0) & (idx < valid_cells), axis=-1)
+        idx = jnp.clip(idx, 0, dims - 1)
+        row = offset + (idx[..., 0] * dims[..., 1] + idx[..., 1]) * dims[..., 2] + idx[..., 2]
+        term = jnp.where(inside, weight, 0.0).astype(flat.dtype)[..., None] * flat[row]
+        out = term if out is None else out + term
+    return out
 
 
 @functools.partial(jax.jit, static_argnames=("output_size", "sampling_ratio", "pool", "enlarge"))
