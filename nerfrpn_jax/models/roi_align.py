@@ -35,6 +35,9 @@ RoIs under 80 voxels read stride 4, 80-160 stride 8, 160-320 stride 16, larger s
 ``level_mode="all"`` instead pools every level and concatenates them on the channel axis
 (fine to coarse), ``(N, S, S, S, L * C)``.
 
+Batches: ``jax.vmap(lambda feats, rois, size: multilevel_roi_align(feats, rois, strides,
+scene_size=size))`` over a list of (B, W_l, L_l, H_l, C) levels, (B, N, 7) RoIs and (B, 3) sizes.
+
 Everything is pure jnp with static shapes: jit-able, vmap-able over RoIs or scenes,
 differentiable in the features (the gathers' transpose is a scatter-add). Memory is
 ``O(N S^3 C)``: the ``r^3`` sub-samples are accumulated one at a time by a `lax.scan`, the
