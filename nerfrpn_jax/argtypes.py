@@ -45,8 +45,8 @@ def float_range(lo: float | None = None, hi: float | None = None, lo_open: bool 
         below = lo is not None and (value <= lo if lo_open else value < lo)
         if below or (hi is not None and value > hi):
             left = "(" if lo_open else "["
-            bounds = (f"{'>' if lo_open else '>='} {lo}" if hi is None else f"<= {hi}" if lo is None
-                      else f"in {left}{lo}, {hi}]")
+            bounds = (f"{'>' if lo_open else '>='} {lo:g}" if hi is None else f"<= {hi:g}" if lo is None
+                      else f"in {left}{lo:g}, {hi:g}]")
             raise argparse.ArgumentTypeError(f"expected a number {bounds}, found {value:g}")
         return value
 

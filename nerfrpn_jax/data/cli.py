@@ -159,9 +159,14 @@ def validation_problems(summary: dict) -> list[str]:
 
 
 def run_validate(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from nerfrpn_jax.data.layout import MissingFileError
     from nerfrpn_jax.data.validate import validate_dataset
     from nerfrpn_jax.files import json_value
 
+    if not Path(args.data_root).is_dir():
+        raise MissingFileError(f"--data-root {args.data_root}: no such folder")
     summary = validate_dataset(args.data_root, args.split_file, density=args.density, progress=not args.quiet)
     problems = validation_problems(summary)
     if args.json:

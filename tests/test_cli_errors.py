@@ -1,0 +1,210 @@
+"""Bad input through the real `nerfrpn` entry point: one line naming what is wrong, never a traceback.
+
+Each case runs ``python -m nerfrpn_jax.cli ARGS`` in a subprocess on tiny files made once per
+session (`bad`), and asserts the exit status, that stderr has no "Traceback", and that the
+message names the file, key or option at fault (every fragment of ``expect``). Placeholders in
+ARGS and ``expect`` are keys of `bad` (``{npz_truncated}``, ``{root}``, ...).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import gzip
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@dataclasses.dataclass(frozen=True)
+class Case:
+    id: str
+    args: str
+    expect: tuple[str, ...]
+    status: int = 2
+    stream: str = "err"  # where the message is: "err" or "out"
+
+
+def _write_features(path: Path, alpha: np.ndarray, **extra) -> None:
+    rgb = np.full(alpha.shape + (3,), 0.5, np.float32)
+    np.savez(path, rgbsigma=np.concatenate([rgb, alpha[..., None]], -1).astype(np.float32),
+             bbox_min=np.zeros(3), bbox_max=np.asarray(alpha.shape, np.float64) * 0.1, **extra)
+
+
+def _room_alpha(shape=(32, 32, 16)) -> np.ndarray:
+    alpha = np.zeros(shape, np.float32)
+    alpha[:, :, :2] = 1.0
+    alpha[8:14, 8:14, 2:8] = 1.0
+    alpha[20:26, 18:28, 2:6] = 1.0
+    return alpha
+
+
+def _nerf_scene(folder: Path, frames: list[dict] | None = None, drop: tuple[str, ...] = (), size: int = 8,
+                images: bool = True) -> Path:
+    """A tiny transforms.json capture (black images) with optional damage."""
+    from PIL import Image
+
+    (folder / "images").mkdir(parents=True, exist_ok=True)
+    if frames is None:
+        frames = []
+        for i in range(3):
+            c2w = np.eye(4)
+            c2w[:3, 3] = [0.0, -2.0 + 0.1 * i, 0.5]
+            frames.append({"file_path": f"images/{i:03d}.png", "transform_matrix": c2w.tolist()})
+    if images:
+        for f in frames:
+            target = folder / f["file_path"]
+            if not target.suffix:
+                target = target.with_suffix(".png")
+            Image.fromarray(np.zeros((size, size, 3), np.uint8)).save(target)
+    meta = {"camera_angle_x": 0.9, "w": size, "h": size, "bbox_min": [-1, -1, 0], "bbox_max": [1, 1, 1],
+            "frames": frames}
+    for key in drop:
+        meta.pop(key)
+    (folder / "transforms.json").write_text(json.dumps(meta))
+    return folder
+
+
+@pytest.fixture(scope="session")
+def bad(tmp_path_factory) -> dict[str, str]:
+    """Tiny good and bad inputs; returns placeholder -> path."""
+    from nerfrpn_jax.data.layout import save_scene, save_split
+
+    d = tmp_path_factory.mktemp("bad_inputs")
+    p: dict[str, Path] = {"tmp": d}
+    # A good dataset of two scenes (alpha recorded) and its split.
+    root = d / "root"
+    boxes = np.array([[11, 11, 5, 6, 6, 6, 0.0], [23, 23, 4, 6, 10, 4, 0.3]], np.float32)
+    alpha = _room_alpha()
+    grid = np.concatenate([np.full(alpha.shape + (3,), 0.5, np.float32), alpha[..., None]], -1)
+    for name in ("a", "b"):
+        save_scene(root, name, grid, np.zeros(3), np.array([3.2, 3.2, 1.6]), boxes, density="alpha")
+    p["root"] = root
+    p["split"] = save_split(root / "split.npz", ["a"], [], ["b"])
+    p["features"] = root / "features" / "a.npz"
+    p["empty_split"] = save_split(d / "empty_split.npz", [], [], [])
+    # Features files: truncated, garbage, wrong kinds, no mode + alpha values, tiny grid, NaN.
+    good = p["features"].read_bytes()
+    (d / "truncated.npz").write_bytes(good[: len(good) // 2])
+    p["npz_truncated"] = d / "truncated.npz"
+    (d / "garbage.npz").write_bytes(os.urandom(2048))
+    p["npz_garbage"] = d / "garbage.npz"
+    (d / "empty.npz").write_bytes(b"")
+    p["npz_empty"] = d / "empty.npz"
+    np.save(d / "array.npy", alpha)
+    p["npy"] = d / "array.npy"
+    from PIL import Image
+
+    Image.fromarray(np.zeros((4, 4, 3), np.uint8)).save(d / "image.png")
+    p["png"] = d / "image.png"
+    np.savez(d / "nokeys.npz", something=np.zeros(3))
+    p["npz_nokeys"] = d / "nokeys.npz"
+    _write_features(d / "alpha_no_mode.npz", alpha)
+    p["alpha_no_mode"] = d / "alpha_no_mode.npz"
+    nan = alpha.copy()
+    nan[0, 0, 0] = np.nan
+    _write_features(d / "nan.npz", nan, density_mode=np.array("alpha"))
+    p["npz_nan"] = d / "nan.npz"
+    np.savez(d / "objects.npz", train_scenes=np.array(["a", None], dtype=object), val_scenes=[], test_scenes=[])
+    p["split_objects"] = d / "objects.npz"
+    (d / "split_truncated.npz").write_bytes(p["split"].read_bytes()[:40])
+    p["split_truncated"] = d / "split_truncated.npz"
+    # Snapshots that are not snapshots.
+    (d / "random.ingp").write_bytes(os.urandom(4096))
+    p["ngp_random"] = d / "random.ingp"
+    (d / "empty.msgpack").write_bytes(b"")
+    p["ngp_empty"] = d / "empty.msgpack"
+    (d / "gzip_garbage.ingp").write_bytes(gzip.compress(os.urandom(1024)))
+    p["ngp_gzip_garbage"] = d / "gzip_garbage.ingp"
+    # Places that cannot be written.
+    (d / "a_file").write_text("not a folder")
+    p["under_file"] = d / "a_file" / "out"
+    p["a_file"] = d / "a_file"
+    used = d / "used_out"
+    used.mkdir()
+    (used / "old.txt").write_text("another run")
+    p["used_out"] = used
+    # Config files.
+    (d / "syntax.py").write_text("def get_config(:\n")
+    p["config_syntax"] = d / "syntax.py"
+    (d / "no_get_config.py").write_text("x = 1\n")
+    p["config_no_get"] = d / "no_get_config.py"
+    # Captures (transforms.json folders).
+    p["nerf_none"] = d / "nerf_none"
+    p["nerf_none"].mkdir()
+    p["nerf_badjson"] = d / "nerf_badjson"
+    p["nerf_badjson"].mkdir()
+    (p["nerf_badjson"] / "transforms.json").write_text("{frames: [}")
+    p["nerf_noimage"] = _nerf_scene(d / "nerf_noimage", images=False)
+    corrupt = _nerf_scene(d / "nerf_corruptimage")
+    (corrupt / "images" / "001.png").write_bytes(b"\x89PNG garbage")
+    p["nerf_corruptimage"] = corrupt
+    nan_pose = [{"file_path": "images/000.png", "transform_matrix": [[float("nan")] * 4] * 4}]
+    p["nerf_nanpose"] = _nerf_scene(d / "nerf_nanpose", frames=nan_pose)
+    p["nerf_noframes"] = _nerf_scene(d / "nerf_noframes", frames=[])
+    p["nerf_nofocal"] = _nerf_scene(d / "nerf_nofocal", drop=("camera_angle_x",))
+    mixed = _nerf_scene(d / "nerf_mixed")
+    Image.fromarray(np.zeros((12, 10, 3), np.uint8)).save(mixed / "images" / "002.png")
+    p["nerf_mixed"] = mixed
+    p["not_a_run"] = d / "nerf_none"
+    return {k: str(v) for k, v in p.items()}
+
+
+def run_cli(args: list[str], timeout: float = 240) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    env.pop("NERFRPN_DEBUG", None)
+    return subprocess.run([sys.executable, "-m", "nerfrpn_jax.cli", *args], capture_output=True, text=True,
+                          timeout=timeout, env=env, cwd=REPO)
+
+
+CASES = [
+    # data validate
+    Case("validate-truncated-split", "data validate --data-root {root} --split-file {split_truncated} --quiet",
+         ("{split_truncated}", "not a readable .npz")),
+    Case("validate-object-split", "data validate --data-root {root} --split-file {split_objects} --quiet",
+         ("{split_objects}", "object")),
+    Case("validate-png-split", "data validate --data-root {root} --split-file {png} --quiet",
+         ("{png}", "PNG image")),
+    Case("validate-missing-root", "data validate --data-root {tmp}/nope --split-file {split} --quiet",
+         ("nope",)),
+    Case("validate-empty-split", "data validate --data-root {root} --split-file {empty_split} --quiet",
+         ("{empty_split}", "no scenes"), status=1),
+    Case("validate-json-empty-split", "data validate --data-root {root} --split-file {empty_split} --quiet --json",
+         ("lists no scenes",), status=1, stream="out"),
+    Case("validate-unknown-density", "data validate --data-root {root} --split-file {split} --density exp",
+         ("--density", "invalid choice")),
+    # data synth / merge
+    Case("synth-zero-scenes", "data synth --out {tmp}/s0 --num-scenes 0", ("--num-scenes", ">= 1")),
+    Case("synth-negative-seed", "data synth --out {tmp}/s1 --num-scenes 1 --seed -1", ("--seed",)),
+    Case("synth-bad-fov", "data synth --out {tmp}/s2 --num-scenes 1 --fov 300", ("--fov", "[1, 179]")),
+    Case("synth-bad-corruption", "data synth --out {tmp}/s3 --num-scenes 1 --corrupt fog=2", ("fog",)),
+    Case("synth-used-out", "data synth --out {used_out} --num-scenes 1 --quiet", ("{used_out}", "--overwrite")),
+    Case("synth-under-file", "data synth --out {under_file} --num-scenes 1 --quiet", ("{a_file}", "is a file")),
+    Case("merge-used-out", "data merge --out {used_out} --source {root}", ("{used_out}", "not empty")),
+    Case("merge-bad-source-key", "data merge --out {tmp}/m1 --source {root},colour=red", ("colour",)),
+    Case("merge-missing-source", "data merge --out {tmp}/m2 --source {tmp}/nope", ("nope",)),
+]
+
+
+def _fill(text: str, paths: dict[str, str]) -> str:
+    return text.format(**paths)
+
+
+@pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
+def test_bad_input_gets_one_clear_line(case, bad):
+    result = run_cli(_fill(case.args, bad).split())
+    message = result.stderr if case.stream == "err" else result.stdout
+    assert "Traceback" not in result.stderr + result.stdout, result.stderr
+    assert result.returncode == case.status, (result.returncode, result.stderr, result.stdout)
+    for fragment in case.expect:
+        assert _fill(fragment, bad) in message, (fragment, message)
+
+
+def test_cases_are_many_and_distinct():
+    assert len({c.id for c in CASES}) == len(CASES)
