@@ -59,18 +59,20 @@ def _median(values):
 
 def bench_model(case: str, repeats: int) -> dict:
     from nerfrpn_jax.detect import inference
+    from nerfrpn_jax.testing import random_model
     from nerfrpn_jax.train.presets import cpu_config, paper_config
+    from nerfrpn_jax.train.trained_model import ShippedModelMissing, load_model
 
     max_res = int(case.rsplit("_", 1)[1])
     weights = "random"
     if case.startswith("paper"):
-        model = inference.random_model(paper_config("fcos", "vgg19", "front3d"))
+        model = random_model(paper_config("fcos", "vgg19", "front3d"))
     else:
         try:
-            model = inference.load_model(None)
+            model = load_model(None)
             weights = f"shipped ({model.path})"
-        except inference.ShippedModelMissing:
-            model = inference.random_model(cpu_config("fcos", "vgg19"))
+        except ShippedModelMissing:
+            model = random_model(cpu_config("fcos", "vgg19"))
     method = inference.ModelMethod(model)
     item = room(max_res)
     first = method.detect(item)

@@ -23,6 +23,7 @@ from nerfrpn_jax.boxes import rotated_iou_3d
 from nerfrpn_jax.data import layout
 from nerfrpn_jax.detect import inference
 from nerfrpn_jax.detect.sources import GridInput
+from nerfrpn_jax.train.trained_model import load_model
 
 ROTATED_DEG = 10.0
 TOP_K = 100
@@ -66,7 +67,7 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "eval_yaw.json"))
     args = parser.parse_args(argv)
 
-    method = inference.ModelMethod(inference.load_model(args.checkpoint))
+    method = inference.ModelMethod(load_model(args.checkpoint))
     rows = []
     for name in layout.load_split(args.split_file)[args.split]:
         scene = layout.load_scene(args.data_root, name)

@@ -119,7 +119,9 @@ def run(args: argparse.Namespace) -> int:
     from nerfrpn_jax.detect import sources
     from nerfrpn_jax.detect.baseline import ThresholdMethod
     from nerfrpn_jax.detect.cli import write_outputs
-    from nerfrpn_jax.detect.inference import CheckpointError, ModelMethod, ShippedModelMissing, load_model
+    from nerfrpn_jax.detect.inference import ModelMethod
+    from nerfrpn_jax.train.checkpoint import CheckpointError
+    from nerfrpn_jax.train.trained_model import ShippedModelMissing, load_model
     from nerfrpn_jax import files
     from nerfrpn_jax.nerf import train as nerf_train
 

@@ -2,8 +2,8 @@
 
 Modules: `baseline` (alpha threshold + room-structure removal + connected components,
 `ThresholdMethod`), `resample` (to a detector's training voxel scale and back),
-`inference` (checkpoint / shipped-model loading, `ModelMethod`: network and
-post-processing), `sources` (features files, NeRF runs, instant-ngp snapshots),
+`inference` (`ModelMethod`: a trained detector's network and post-processing; the
+checkpoint and the shipped model are read by `nerfrpn_jax.train.trained_model`), `sources` (features files, NeRF runs, instant-ngp snapshots),
 `proposals` (the result type and its JSON / npz files), `visualize` (PNG pictures,
 .ply / .glb boxes), `evaluate` (a method over a dataset split, `evaluate_proposals`),
 `cli` (the two commands). Names below are imported lazily so that ``nerfrpn --help``
@@ -19,11 +19,7 @@ _EXPORTS = {
     "Resampling": "resample",
     "plan_resampling": "resample",
     "resample_grid": "resample",
-    "CheckpointError": "inference",
-    "ShippedModelMissing": "inference",
-    "SHIPPED_DIR": "inference",
     "ModelMethod": "inference",
-    "load_model": "inference",
     "GridInput": "sources",
     "FieldInput": "sources",
     "load_features": "sources",

@@ -97,7 +97,8 @@ def make_method(args):
         config = ThresholdConfig(**{k: v for k, v in overrides.items() if v is not None},
                                  remove_structure=not args.keep_structure)
         return ThresholdMethod(config)
-    from nerfrpn_jax.detect.inference import ModelMethod, load_model
+    from nerfrpn_jax.detect.inference import ModelMethod
+    from nerfrpn_jax.train.trained_model import load_model
 
     return ModelMethod(load_model(args.checkpoint), input_scale=args.input_scale)
 
@@ -204,7 +205,7 @@ def write_outputs(out_dir, item, proposals, *, top_k: int = 20, export_top_k: in
 
 def save_sampled_grid(path, item) -> str:
     """Writes a sampled grid as a features .npz (alpha density) so `--features` can reuse it."""
-    from nerfrpn_jax.nerf.cli import write_features
+    from nerfrpn_jax.nerf.grid_export import write_features
 
     return str(write_features(str(path), item.grid, item.frame, "alpha", item.gt_boxes))
 

@@ -1,18 +1,9 @@
-"""Running a trained detector on one grid: checkpoint loading, resampling, the network,
-post-processing, and boxes mapped back to the input grid.
+"""Running a trained detector on one grid: resampling, the network, post-processing, and
+boxes mapped back to the input grid.
 
-Checkpoints are training workdirs of `nerfrpn_jax.train` (``nerfrpn train``)::
-
-    WORKDIR/config.json                       the resolved training config
-    WORKDIR/checkpoints/best/<step>/          orbax: item "state" (TrainState dict), "meta"
-    WORKDIR/checkpoints/latest/<step>/
-
-`load_model` accepts WORKDIR (the best checkpoint, else the latest) or one step folder
-``WORKDIR/checkpoints/{best,latest}/<step>``; without a path it loads the SHIPPED model,
-a workdir of the same layout under ``nerfrpn_jax/assets/shipped/`` (`SHIPPED_DIR`), and
-says clearly when none is installed. Only ``params`` and ``model_state`` are read (no
-optimizer). The training voxel scale is the config's ``data.max_res`` (voxels on the
-longest side of the training grids).
+The detector comes as a `nerfrpn_jax.train.trained_model.LoadedModel` (`load_model` there
+reads training checkpoints and the shipped model); its training voxel scale is
+``trained_max_res`` (the config's ``data.max_res``).
 
 `ModelMethod.detect` on a (W, L, H, 4) grid, per stage (each compiled ahead of time once
 per shape, so compile time is reported apart from run time):
@@ -41,11 +32,8 @@ resamples it in ONE compiled graph (stage ``sampling``), then runs 2-5.
 
 from __future__ import annotations
 
-import dataclasses
-import json
-import math
 import time
-from pathlib import Path
+from typing import TYPE_CHECKING
 
 import jax
 import jax.numpy as jnp
@@ -55,221 +43,8 @@ from nerfrpn_jax.detect.proposals import Heatmap, Proposals
 from nerfrpn_jax.detect.resample import DEFAULT_TOLERANCE, Resampling, plan_resampling, resample_grid
 from nerfrpn_jax.detect.sources import FieldInput, GridInput
 
-SHIPPED_DIR = Path(__file__).resolve().parent.parent / "assets" / "shipped"
-CONFIG_FILE = "config.json"
-CHECKPOINT_KINDS = ("best", "latest")
-PAD_MULTIPLE = 32
-
-
-class CheckpointError(ValueError):
-    """A checkpoint is missing or unusable (the message says what and where)."""
-
-
-class ShippedModelMissing(CheckpointError, FileNotFoundError):
-    """No shipped model is installed under `SHIPPED_DIR`."""
-
-
-@dataclasses.dataclass
-class LoadedModel:
-    """A detector with its trained variables.
-
-    Attributes:
-      detector: the `nerfrpn_jax.models.detector.Detector` module.
-      variables: {"params": ..., **model_state} (jnp arrays).
-      config: the training config (ml_collections ConfigDict).
-      trained_max_res: voxels on the longest side of the training grids.
-      path: the step folder the variables came from.
-      kind: "best", "latest" or "random" (`random_model`).
-      step: the training step.
-      shipped: whether it is the shipped model.
-    """
-
-    detector: object
-    variables: dict
-    config: object
-    trained_max_res: int
-    path: str
-    kind: str
-    step: int
-    shipped: bool = False
-
-    def describe(self) -> dict:
-        c = self.config
-        return {
-            "checkpoint": self.path,
-            "checkpoint_kind": self.kind,
-            "step": self.step,
-            "shipped": self.shipped,
-            "config_name": str(c.get("name", "")),
-            "head": c.model.head,
-            "backbone": c.model.backbone,
-            "strides": list(self.detector.strides),
-            "trained_max_res": self.trained_max_res,
-            "nms_iou": float(self.detector.config.nms_iou),
-            "post_nms_top_k": int(self.detector.config.post_nms_top_k),
-        }
-
-
-def _step_dirs(directory: Path) -> list[Path]:
-    if not directory.is_dir():
-        return []
-    steps = [p for p in directory.iterdir() if p.is_dir() and p.name.isdigit()]
-    return sorted(steps, key=lambda p: int(p.name))
-
-
-def find_checkpoint(path) -> tuple[Path, Path, str]:
-    """(workdir, step folder, kind) for a workdir or a step folder (module doc).
-
-    Raises:
-      CheckpointError: no config.json, or no checkpoint step under checkpoints/best or
-        checkpoints/latest.
-    """
-    path = Path(path)
-    if not path.exists():
-        raise CheckpointError(f"{path}: checkpoint not found")
-    if path.name.isdigit() and path.parent.name in CHECKPOINT_KINDS:
-        workdir, step_dir, kind = path.parent.parent.parent, path, path.parent.name
-    else:
-        workdir = path
-        step_dir, kind = None, None
-        for k in CHECKPOINT_KINDS:
-            steps = _step_dirs(path / "checkpoints" / k)
-            if steps:
-                step_dir, kind = steps[-1], k
-                break
-        if step_dir is None:
-            raise CheckpointError(
-                f"{path}: no checkpoint: expected a training workdir with checkpoints/best/<step>/ or "
-                "checkpoints/latest/<step>/ (from `nerfrpn train`), or such a step folder"
-            )
-    if not (workdir / CONFIG_FILE).is_file():
-        raise CheckpointError(
-            f"{workdir}: {CONFIG_FILE} not found next to checkpoints/ (needed to build the model)")
-    return workdir, step_dir, kind
-
-
-def load_training_config(workdir):
-    """The ml_collections config saved in ``workdir/config.json``."""
-    import ml_collections
-
-    path = Path(workdir) / CONFIG_FILE
-    try:
-        return ml_collections.ConfigDict(json.loads(path.read_text()))
-    except (OSError, json.JSONDecodeError) as e:
-        raise CheckpointError(f"{path}: cannot read the training config ({e})") from e
-
-
-def build_from_config(config):
-    """The `Detector` of a training config (`nerfrpn_jax.train.model.detector_options`)."""
-    from nerfrpn_jax.models.detector import build_detector
-    from nerfrpn_jax.train.model import detector_options
-
-    try:
-        return build_detector(detector_options(config))
-    except (AttributeError, KeyError, ValueError) as e:
-        raise CheckpointError(f"the training config does not describe a detector: {e}") from e
-
-
-def trained_max_res(config) -> int:
-    try:
-        value = int(config.data.max_res)
-    except (AttributeError, KeyError, TypeError, ValueError) as e:
-        raise CheckpointError(
-            f"the training config records no data.max_res (training voxel scale): {e}") from e
-    if value < 1:
-        raise CheckpointError(f"the training config's data.max_res must be >= 1, found {value}")
-    return value
-
-
-def _restore_state(step_dir: Path) -> dict:
-    """The raw "state" item of an orbax step folder (nested dicts of arrays)."""
-    import orbax.checkpoint as ocp
-
-    item = step_dir / "state"
-    if not item.is_dir():
-        raise CheckpointError(f"{step_dir}: no 'state' item (not a nerfrpn_jax.train checkpoint)")
-    try:
-        with ocp.StandardCheckpointer() as checkpointer:
-            return checkpointer.restore(item.absolute())
-    except Exception as e:  # orbax raises many types for unreadable checkpoints
-        raise CheckpointError(f"{item}: cannot restore the checkpoint ({type(e).__name__}: {e})") from e
-
-
-def _check_tree(restored, expected, where: str) -> None:
-    got = jax.tree_util.tree_structure(restored)
-    want = jax.tree_util.tree_structure(expected)
-    if got != want:
-        raise CheckpointError(f"{where}: the parameters do not match the model of config.json")
-    for (path, a), b in zip(jax.tree_util.tree_flatten_with_path(restored)[0], jax.tree.leaves(expected)):
-        if tuple(np.shape(a)) != tuple(b.shape):
-            raise CheckpointError(
-                f"{where}: parameter {jax.tree_util.keystr(path)} has shape {np.shape(a)}, "
-                f"the model expects {b.shape}"
-            )
-
-
-def abstract_variables(detector, channels: int = 4) -> dict:
-    """Shapes of the detector's variables (no compilation; parameters do not depend on the
-    grid size, so a 32^3 grid stands in)."""
-    grid = jax.ShapeDtypeStruct((1, PAD_MULTIPLE, PAD_MULTIPLE, PAD_MULTIPLE, channels), jnp.float32)
-    return jax.eval_shape(lambda g: detector.init(jax.random.PRNGKey(0), g, False), grid)
-
-
-def load_model(checkpoint=None) -> LoadedModel:
-    """Loads a detector checkpoint, or the shipped model when ``checkpoint`` is None.
-
-    Raises:
-      ShippedModelMissing: no checkpoint given and none shipped.
-      CheckpointError: a missing or unusable checkpoint (naming the path).
-    """
-    shipped = checkpoint is None
-    if shipped:
-        if not (SHIPPED_DIR / CONFIG_FILE).is_file():
-            raise ShippedModelMissing(
-                f"no shipped model is installed (expected a training workdir with {CONFIG_FILE} and "
-                f"checkpoints/ under {SHIPPED_DIR}); train one with `nerfrpn train` and pass "
-                "--checkpoint WORKDIR, or use --method threshold"
-            )
-        checkpoint = SHIPPED_DIR
-    workdir, step_dir, kind = find_checkpoint(checkpoint)
-    config = load_training_config(workdir)
-    detector = build_from_config(config)
-    state = _restore_state(step_dir)
-    for key in ("params", "model_state"):
-        if key not in state:
-            raise CheckpointError(f"{step_dir}: the state has no {key!r} (found {sorted(state)})")
-    variables = {"params": state["params"], **(state["model_state"] or {})}
-    _check_tree(variables, abstract_variables(detector), str(step_dir))
-    variables = jax.tree.map(jnp.asarray, variables)
-    return LoadedModel(detector, variables, config, trained_max_res(config), str(step_dir), kind,
-                       int(step_dir.name), shipped)
-
-
-def random_variables(detector, seed: int = 0) -> dict:
-    """Random variables of the detector's structure, drawn on the host: He-normal kernels
-    (std sqrt(2 / fan_in)), zero biases, unit norm scales and per-level scales, batch-norm
-    mean 0 / var 1. Not the modules' own initialisers (whose compiled init takes ~40 s on
-    a 2-core CPU even for the tiny model): for timing and tests only."""
-    rng = np.random.default_rng(seed)
-
-    def draw(path, leaf):
-        name = str(getattr(path[-1], "key", path[-1]))
-        shape, dtype = leaf.shape, leaf.dtype
-        if name == "kernel":
-            fan_in = int(np.prod(shape[:-1])) or 1
-            return jnp.asarray(rng.normal(0.0, math.sqrt(2.0 / fan_in), shape), dtype)
-        if name in ("bias", "mean"):
-            return jnp.zeros(shape, dtype)
-        return jnp.ones(shape, dtype)  # norm scales, batch-norm var, FCOS level scales
-
-    return jax.tree_util.tree_map_with_path(draw, abstract_variables(detector))
-
-
-def random_model(config, seed: int = 0) -> LoadedModel:
-    """A detector of a training config with `random_variables` (for timing and tests)."""
-    detector = build_from_config(config)
-    return LoadedModel(detector, dict(random_variables(detector, seed)), config, trained_max_res(config), "",
-                       "random", 0)
+if TYPE_CHECKING:
+    from nerfrpn_jax.train.trained_model import LoadedModel
 
 
 def level0_objectness(detector, outputs, mask) -> jax.Array:

@@ -6,7 +6,7 @@
   a file on its own is read with the same checks and has none.
 * `field_from_run`: a run folder of ``nerfrpn nerf fit`` (latest checkpoint).
 * `field_from_ngp`: an instant-ngp snapshot (``.msgpack`` / ``.ingp``) via the importer
-  of `nerfrpn_jax.nerf.ngp_snapshot`.
+  of `nerfrpn_jax.nerf.ngp_snapshot` (box: `nerfrpn_jax.nerf.grid_export.occupied_box`).
 
 A field is sampled on a `GridFrame`: the run's scene box (or the snapshot's occupied
 box) at ``max_res`` voxels on the longest side (`nerfrpn_jax.nerf.sampler.grid_for_box`),
@@ -169,7 +169,7 @@ def field_from_ngp(snapshot, *, max_res: int = 160, bbox_from=None, num_directio
     """An instant-ngp snapshot as a `FieldInput` (grid: the snapshot's occupied box at
     ``max_res``, or the grid of ``bbox_from``; RGB averaged over directions on a sphere)."""
     from nerfrpn_jax.nerf import ngp_snapshot, sampler
-    from nerfrpn_jax.nerf.cli import occupied_box
+    from nerfrpn_jax.nerf.grid_export import occupied_box
 
     snapshot = Path(snapshot)
     if not snapshot.is_file():

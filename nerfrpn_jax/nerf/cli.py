@@ -15,7 +15,6 @@ from __future__ import annotations
 import json
 import os
 import sys
-import tempfile
 
 
 def register(subparsers) -> None:
@@ -209,6 +208,7 @@ def _read_reference_grid(path):
 
     from nerfrpn_jax.boxes import GridFrame
     from nerfrpn_jax.data import layout
+    from nerfrpn_jax.nerf.grid_export import features_location
 
     try:
         with np.load(path, allow_pickle=False) as data:
@@ -227,7 +227,7 @@ def _read_reference_grid(path):
         raise ValueError(f"{path}: cannot read --bbox-from file ({e})") from e
     grid = GridFrame(tuple(lo), tuple(hi), res)
     boxes = categories = None
-    root, name = _layout_root(path)
+    root, name = features_location(path)
     if root is not None and os.path.isfile(layout.obb_path(root, name)):
         boxes = np.load(layout.obb_path(root, name))
         labels = layout.labels_path(root, name)
@@ -235,40 +235,6 @@ def _read_reference_grid(path):
             with open(labels) as f:
                 categories = json.load(f)
     return grid, boxes, categories
-
-
-def _layout_root(path):
-    """(root, name) when ``path`` is ROOT/features/NAME.npz, else (None, None)."""
-    from nerfrpn_jax.data import layout
-
-    parent = os.path.dirname(os.path.abspath(path))
-    if os.path.basename(parent) == layout.FEATURES_DIR and path.endswith(".npz"):
-        return os.path.dirname(parent), os.path.basename(path)[: -len(".npz")]
-    return None, None
-
-
-def write_features(out, rgbsigma, grid, density_mode, boxes=None, categories=None, extra=None) -> str:
-    """Writes a sampled grid with `layout.save_scene` (see `nerf sample --help`)."""
-    import shutil
-
-    import numpy as np
-
-    from nerfrpn_jax.data import layout
-
-    boxes = np.zeros((0, 7), np.float32) if boxes is None else boxes
-    root, name = _layout_root(out)
-    kwargs = dict(density=density_mode, categories=categories, extra=extra)
-    if root is not None:
-        return str(layout.save_scene(root, name, rgbsigma, grid.bbox_min, grid.bbox_max, boxes, **kwargs))
-    if not out.endswith(".npz"):
-        raise ValueError(f"--out {out}: expected a .npz path")
-    folder = os.path.dirname(os.path.abspath(out))
-    os.makedirs(folder, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=folder) as tmp:
-        stem = os.path.basename(out)[: -len(".npz")]
-        written = layout.save_scene(tmp, stem, rgbsigma, grid.bbox_min, grid.bbox_max, boxes, **kwargs)
-        shutil.move(str(written), out)
-    return out
 
 
 def _density_mode(args) -> str:
@@ -280,6 +246,7 @@ def run_sample(args) -> int:
     import numpy as np
 
     from nerfrpn_jax.nerf import sampler, train
+    from nerfrpn_jax.nerf.grid_export import write_features
 
     run = train.load_run(args.run)
     grid, boxes, categories = _grid_from(args, (run.bbox_min, run.bbox_max))
@@ -311,6 +278,7 @@ def run_import(args) -> int:
     import numpy as np
 
     from nerfrpn_jax.nerf import ngp_snapshot, sampler
+    from nerfrpn_jax.nerf.grid_export import occupied_box, write_features
 
     snap = ngp_snapshot.import_snapshot(args.snapshot)
     print(f"{args.snapshot}: layout {snap.info['layout_matched']} (checked "
@@ -334,26 +302,6 @@ def run_import(args) -> int:
     path = write_features(args.out, rgbsigma, grid, _density_mode(args), boxes, categories, extra)
     _report_grid(path, rgbsigma, grid, args)
     return 0
-
-
-def occupied_box(snap):
-    """World box (metres) of the density grid's occupied cells (optical thickness > 0.01),
-    or of the field's cube when there is no density grid or nothing is occupied."""
-    import numpy as np
-
-    frame = snap.field_config.frame
-    if snap.density_grid is not None:
-        for cascade in range(snap.density_grid.shape[0]):
-            occ = snap.density_grid[cascade] > 0.01
-            if occ.any():
-                size = occ.shape[0]
-                idx = np.argwhere(occ)
-                half = 2.0 ** (cascade - 1)
-                lo_q = 0.5 - half + idx.min(0) / size * 2 * half
-                hi_q = 0.5 - half + (idx.max(0) + 1) / size * 2 * half
-                a, b = frame.field_to_world(lo_q), frame.field_to_world(hi_q)
-                return np.minimum(a, b), np.maximum(a, b)
-    return frame.world_aabb()
 
 
 def run_export(args) -> int:

@@ -41,6 +41,7 @@ import numpy as np
 
 from nerfrpn_jax.train import config_utils, input_pipeline, optim
 from nerfrpn_jax.train import step as step_lib
+from nerfrpn_jax.train.checkpoint import CONFIG_FILE, RunCheckpoints
 from nerfrpn_jax.train.state import (
     TrainableModel,
     TrainState,
@@ -271,8 +272,6 @@ def train(
       TrainSetupError: a config, workdir or batch geometry that cannot work (clear message).
       nerfrpn_jax.data.layout.DatasetError: missing or malformed data.
     """
-    from nerfrpn_jax.train.checkpoint import RunCheckpoints
-
     if not config.data.root:
         raise TrainSetupError("set the dataset directory: --config.data.root=DIR")
     # pmap over all devices of all processes unless a (single-process) subset is asked for:
@@ -307,7 +306,7 @@ def warm_start(state: TrainState, source: str, tx) -> tuple[TrainState, str]:
       ValueError: the checkpoint's variables do not match the configured model (the first
         differing name or shape is named).
     """
-    from nerfrpn_jax.detect.inference import load_model
+    from nerfrpn_jax.train.trained_model import load_model
 
     loaded = load_model(None if source == "shipped" else source)
     params = loaded.variables["params"]
@@ -373,7 +372,7 @@ class _Run:
         return state
 
     def _write_config(self, resume: bool) -> None:
-        path = self.workdir / "config.json"
+        path = self.workdir / CONFIG_FILE
         if resume and path.is_file():
             old = json.loads(path.read_text())
             new = json.loads(config_utils.config_to_json(self.config))

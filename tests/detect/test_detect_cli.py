@@ -151,9 +151,9 @@ def test_bad_inputs_give_clear_errors(dataset, tmp_path, capsys):
 
 
 def test_missing_shipped_model_is_reported(dataset, tmp_path, capsys, monkeypatch):
-    from nerfrpn_jax.detect import inference
+    from nerfrpn_jax.train import trained_model
 
-    monkeypatch.setattr(inference, "SHIPPED_DIR", tmp_path / "shipped")
+    monkeypatch.setattr(trained_model, "SHIPPED_DIR", tmp_path / "shipped")
     root, split = dataset
     rc, err = run_error(["eval", "--data-root", str(root), "--split-file", str(split),
                          "--json", str(tmp_path / "m.json")], capsys)

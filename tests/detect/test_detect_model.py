@@ -14,6 +14,8 @@ from nerfrpn_jax.cli import main
 from nerfrpn_jax.detect import inference
 from nerfrpn_jax.detect.resample import plan_resampling, resample_grid
 from nerfrpn_jax.detect.sources import GridInput
+from nerfrpn_jax.testing import random_model
+from nerfrpn_jax.train.trained_model import load_model
 
 TRAINED_MAX_RES = 32
 
@@ -41,7 +43,7 @@ def checkpoint(tmp_path_factory):
 
     workdir = tmp_path_factory.mktemp("tiny_workdir")
     config = tiny_config()
-    model = inference.random_model(config, seed=3)
+    model = random_model(config, seed=3)
     params = model.variables["params"]
     model_state = {k: v for k, v in model.variables.items() if k != "params"}
     tx = optim.make_optimizer(config.optim)
@@ -56,7 +58,7 @@ def checkpoint(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def method(checkpoint):
-    return inference.ModelMethod(inference.load_model(checkpoint[0]))
+    return inference.ModelMethod(load_model(checkpoint[0]))
 
 
 def test_load_model_restores_the_saved_variables(checkpoint, method):
@@ -66,7 +68,7 @@ def test_load_model_restores_the_saved_variables(checkpoint, method):
     assert not loaded.shipped
     for a, b in zip(jax.tree.leaves(loaded.variables), jax.tree.leaves(model.variables)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    again = inference.load_model(workdir / "checkpoints" / "best" / "11")
+    again = load_model(workdir / "checkpoints" / "best" / "11")
     assert again.path == loaded.path
 
 

@@ -7,13 +7,14 @@ from nerfrpn_jax.data.synth.scene import generate_scene
 from nerfrpn_jax.detect import inference
 from nerfrpn_jax.detect.sources import GridInput
 from nerfrpn_jax.evaluation import evaluate_proposals
+from nerfrpn_jax.train.trained_model import load_model
 
 # Far from the training scenes' seeds (scene_seed(0, i), i < 360).
 SEEDS = (9_100_001, 9_100_002, 9_100_003)
 
 
 def test_shipped_model_loads_and_detects_unseen_rooms():
-    model = inference.load_model()
+    model = load_model()
     assert model.shipped and model.trained_max_res == 64
     assert model.detector.config.head == "fcos" and model.detector.config.nms_iou == 0.3
     method = inference.ModelMethod(model)

@@ -11,7 +11,7 @@ import pytest
 
 from conftest import tiny_config
 from nerfrpn_jax.train import input_pipeline as ip
-from nerfrpn_jax.train.checkpoint import RunCheckpoints
+from nerfrpn_jax.train.checkpoint import META_ITEM, RunCheckpoints, find_checkpoint, read_state
 from nerfrpn_jax.train.loop import NonFiniteLossError, TrainSetupError, train
 from train_toy import toy_trainable
 
@@ -66,11 +66,15 @@ def test_best_checkpoint_tracks_recall_50(toy_run):
     recalls = [(step, m["recall_50"]) for step, m in toy_run.evaluations]
     assert [s for s, _ in recalls] == [1, 2, 3]
     best_step = max(recalls, key=lambda sr: (sr[1], -sr[0]))[0]  # first of the highest
+    # a workdir is read through its best checkpoint, as inference and warm starts read it
+    _, step_dir, kind = find_checkpoint(toy_run.workdir)
+    assert kind == "best" and int(step_dir.name) == best_step == int(read_state(step_dir)["step"])
+    meta = json.loads((step_dir / META_ITEM / "metadata").read_text())  # orbax JsonSave's file
+    assert meta["best_step"] == best_step
+    assert meta["metrics"]["recall_50"] == pytest.approx(dict(recalls)[best_step])
     checkpoints = RunCheckpoints(toy_run.workdir)
     try:
-        state, meta = checkpoints.restore_best(toy_run.state)
-        assert checkpoints.best_step() == best_step == meta["best_step"] == int(state.step)
-        assert meta["metrics"]["recall_50"] == pytest.approx(dict(recalls)[best_step])
+        assert checkpoints.best_step() == best_step
         latest, _ = checkpoints.restore_latest(toy_run.state)
         np.testing.assert_array_equal(latest.params["out"]["kernel"], toy_run.state.params["out"]["kernel"])
     finally:

@@ -8,20 +8,21 @@ import numpy as np
 import optax
 import pytest
 
-from nerfrpn_jax.detect import inference
+from nerfrpn_jax.testing import random_model
 from nerfrpn_jax.train.loop import warm_start
+from nerfrpn_jax.train.trained_model import load_model
 from nerfrpn_jax.train.state import TrainState
 
 
 def _random_state(config, tx) -> TrainState:
-    variables = dict(inference.random_model(config, seed=3).variables)
+    variables = dict(random_model(config, seed=3).variables)
     params = variables.pop("params")
     return TrainState(step=jnp.zeros((), jnp.int32), params=params, model_state=variables,
                       opt_state=tx.init(params), rng=jax.random.PRNGKey(0))
 
 
 def test_warm_start_takes_the_shipped_variables_and_a_fresh_optimizer():
-    shipped = inference.load_model()
+    shipped = load_model()
     tx = optax.adam(1e-3)
     state = _random_state(shipped.config, tx)
     warm, note = warm_start(state, "shipped", tx)
@@ -39,7 +40,7 @@ def test_warm_start_takes_the_shipped_variables_and_a_fresh_optimizer():
 
 
 def test_warm_start_names_the_first_mismatching_variable():
-    shipped = inference.load_model()
+    shipped = load_model()
     other = shipped.config.copy_and_resolve_references()
     other.model.fpn_channels = 16
     tx = optax.adam(1e-3)
