@@ -12,7 +12,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from nerfrpn_jax.train.trained_model import LoadedModel, abstract_variables, build_from_config, trained_max_res
+from nerfrpn_jax.train.trained_model import (
+    LoadedModel,
+    abstract_variables,
+    build_from_config,
+    trained_max_res,
+)
 
 
 def random_variables(detector, seed: int = 0) -> dict:

@@ -3,9 +3,10 @@
 Modules: `baseline` (alpha threshold + room-structure removal + connected components,
 `ThresholdMethod`), `resample` (to a detector's training voxel scale and back),
 `inference` (`ModelMethod`: a trained detector's network and post-processing; the
-checkpoint and the shipped model are read by `nerfrpn_jax.train.trained_model`), `sources` (features files, NeRF runs, instant-ngp snapshots),
-`proposals` (the result type and its JSON / npz files), `visualize` (PNG pictures,
-.ply / .glb boxes), `evaluate` (a method over a dataset split, `evaluate_proposals`),
+checkpoint and the shipped model are read by `nerfrpn_jax.train.trained_model`),
+`sources` (features files, NeRF runs, instant-ngp snapshots), `proposals` (the result
+type and its JSON / npz files), `visualize` (PNG pictures, .ply / .glb boxes),
+`split_eval` (a method evaluated over a dataset split, `evaluate_proposals`),
 `cli` (the two commands). Names below are imported lazily so that ``nerfrpn --help``
 does not pull in jax.
 """
@@ -22,10 +23,10 @@ _EXPORTS = {
     "ModelMethod": "inference",
     "GridInput": "sources",
     "FieldInput": "sources",
-    "load_features": "sources",
+    "grid_from_features": "sources",
     "Proposals": "proposals",
     "save_proposals": "proposals",
-    "evaluate_split": "evaluate",
+    "evaluate_method_on_split": "split_eval",
 }
 
 __all__ = sorted(_EXPORTS)

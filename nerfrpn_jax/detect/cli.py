@@ -109,14 +109,15 @@ def _fail(command: str, error: Exception) -> int:
 
 
 def run_eval(args: argparse.Namespace) -> int:
-    from nerfrpn_jax.detect.evaluate import evaluate_split, format_per_scene
+    from nerfrpn_jax.detect.split_eval import evaluate_method_on_split, format_per_scene
     from nerfrpn_jax import files
     from nerfrpn_jax.evaluation import format_table
 
     try:
         method = make_method(args)
-        metrics = evaluate_split(method, args.data_root, args.split_file, args.split, density=args.density,
-                                 progress=not args.quiet, max_scenes=args.max_scenes)
+        metrics = evaluate_method_on_split(method, args.data_root, args.split_file, args.split,
+                                           density=args.density, progress=not args.quiet,
+                                           max_scenes=args.max_scenes)
     except (ValueError, FileNotFoundError) as e:
         return _fail("eval", e)
     described = metrics["method"]
@@ -137,7 +138,7 @@ def run_detect(args: argparse.Namespace) -> int:
     try:
         method = make_method(args)
         if args.features:
-            item = sources.load_features(args.features, args.density)
+            item = sources.grid_from_features(args.features, args.density)
             proposals = method.detect(item)
         else:
             if args.density:

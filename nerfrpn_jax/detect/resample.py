@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from nerfrpn_jax.boxes import BOX_DIM, GridFrame
+from nerfrpn_jax.boxes import BOX_DIM
 
 # Grids within this relative difference of the trained scale are used as they are.
 DEFAULT_TOLERANCE = 0.05
@@ -59,26 +59,12 @@ class Resampling:
         return np.asarray(self.input_shape, np.float64) * self.scale
 
     def boxes_to_input(self, boxes) -> np.ndarray:
-        """(..., 7) boxes in resampled voxels -> (..., 7) boxes in input voxels."""
-        return self._scale_boxes(boxes, 1.0 / self.scale)
-
-    def boxes_to_output(self, boxes) -> np.ndarray:
-        """(..., 7) boxes in input voxels -> (..., 7) boxes in resampled voxels."""
-        return self._scale_boxes(boxes, self.scale)
-
-    @staticmethod
-    def _scale_boxes(boxes, factor: float) -> np.ndarray:
-        """Centres and sizes times ``factor``, theta unchanged."""
+        """(..., 7) boxes in resampled voxels -> (..., 7) boxes in input voxels: centres and
+        sizes divided by s, theta unchanged."""
         boxes = np.asarray(boxes, np.float64)
-        scale = np.full(BOX_DIM, factor)
+        scale = np.full(BOX_DIM, 1.0 / self.scale)
         scale[-1] = 1.0
         return (boxes * scale).astype(np.float32)
-
-    def output_frame(self, frame: GridFrame) -> GridFrame:
-        """The world frame (metres) of the resampled grid of an input grid with ``frame``."""
-        lo = np.asarray(frame.bbox_min, np.float64)
-        out_voxel = frame.voxel_size / self.scale
-        return GridFrame(tuple(lo), tuple(lo + np.asarray(self.output_shape) * out_voxel), self.output_shape)
 
 
 def plan_resampling(

@@ -1,6 +1,6 @@
 """The inputs `nerfrpn detect` accepts, as grids or as fields to sample.
 
-* `load_features`: a features ``.npz`` of the released layout (rgbsigma, bbox_min,
+* `grid_from_features`: a features ``.npz`` of the released layout (rgbsigma, bbox_min,
   bbox_max, ...). Inside a dataset (``ROOT/features/NAME.npz`` with ``ROOT/obb/NAME.npy``)
   the scene is read by `nerfrpn_jax.data.layout.load_scene` and brings its ground truth;
   a file on its own is read with the same checks and has none.
@@ -83,8 +83,8 @@ def dataset_location(path) -> tuple[Path, str] | None:
     return None
 
 
-def load_features(path, density: str | None = None) -> GridInput:
-    """Reads a features .npz (module doc).
+def grid_from_features(path, density: str | None = None) -> GridInput:
+    """A features .npz as a `GridInput` (module doc).
 
     Args:
       path: the file.

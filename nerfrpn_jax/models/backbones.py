@@ -3,7 +3,7 @@
 Names: ``"vgg19"`` (`VGG19`, the "EF" variant), ``"resnet50"`` (`ResNet50`), ``"swin_s"``
 (`SwinS`). Each backbone maps ``(B, W, L, H, C_in)`` to 4 maps at its ``feature_strides``
 (4/8/16/32 voxels, or 1/2/4/8 for VGG19 with ``stem=False``) and requires W, L, H to be
-multiples of the coarsest stride (pad with `nerfrpn_jax.models.padding.pad_to_multiple`).
+multiples of the coarsest stride (pad with `nerfrpn_jax.data.batching.pad_batch`).
 
 `FeatureExtractor` adds `FPN3D`: 4 maps of ``fpn_channels`` at the same strides. The FPN
 form per backbone follows the authors' parameter counts (4 input channels):

@@ -1,11 +1,11 @@
-"""Grid padding to a multiple of the coarsest stride, and per-level validity masks.
+"""The grid-size check of the backbones, and per-level validity masks of padded grids.
 
 The backbones never change their strides with the input size: a grid whose spatial size is
 not a multiple of the coarsest feature stride (32 for all three backbones) is refused
-(`validate_grid`). Callers pad first with `pad_to_multiple`, which appends zero voxels at
-the high end of each axis (so voxel coordinates of real voxels are unchanged) and returns
-a mask of the real voxels; `downsample_mask` turns that mask into each level's validity so
-the heads never propose boxes from padding.
+(`validate_grid`). Callers pad first (`nerfrpn_jax.data.batching.pad_batch` appends zero
+voxels at the high end of each axis, so voxel coordinates of real voxels are unchanged, and
+returns a mask of the real voxels); `downsample_mask` turns that mask into each level's
+validity so the heads never propose boxes from padding.
 
 Layout: grids ``(B, W, L, H, C)``, masks ``(B, W, L, H)`` bool, W/L/H in voxels.
 """
@@ -39,38 +39,7 @@ def validate_grid(x: jax.Array, coarsest_stride: int, name: str) -> None:
             f"{name}: grid (W, L, H) = {spatial} voxels must be a positive multiple of the "
             f"coarsest feature stride {coarsest_stride} in every axis (strides never change "
             f"with the input size); pad it first, e.g. with "
-            f"nerfrpn_jax.models.padding.pad_to_multiple(grid, mask, {coarsest_stride}) -> {padded}")
-
-
-def pad_to_multiple(
-    grid: jax.Array, mask: jax.Array | None = None, multiple: int = 32
-) -> tuple[jax.Array, jax.Array]:
-    """Zero-pads a grid at the high end of W, L, H up to multiples of ``multiple`` voxels.
-
-    Args:
-      grid: ``(B, W, L, H, C)`` features.
-      mask: ``(B, W, L, H)`` validity of the input voxels (bool or 0/1), or None (all valid).
-      multiple: the coarsest stride to pad to (> 0). Each padded size is at least ``multiple``.
-
-    Returns:
-      ``(padded grid (B, W', L', H', C), padded mask (B, W', L', H') bool)``; padding voxels are
-      zero in the grid and False in the mask; real voxels keep their coordinates.
-
-    Raises:
-      ValueError: wrong ranks, a mask shape that does not match the grid, ``multiple <= 0``.
-    """
-    if multiple <= 0:
-        raise ValueError(f"pad_to_multiple: multiple must be positive, found {multiple}")
-    if grid.ndim != 5:
-        raise ValueError(f"pad_to_multiple: expected grid (B, W, L, H, C), found {tuple(grid.shape)}")
-    if mask is None:
-        mask = jnp.ones(grid.shape[:4], bool)
-    elif tuple(mask.shape) != tuple(grid.shape[:4]):
-        raise ValueError(f"pad_to_multiple: mask shape {tuple(mask.shape)} does not match the "
-                         f"grid's (B, W, L, H) = {tuple(grid.shape[:4])}")
-    extra = [max(_ceil_to(n, multiple), multiple) - n for n in grid.shape[1:4]]
-    pads = [(0, 0)] + [(0, e) for e in extra]
-    return jnp.pad(grid, pads + [(0, 0)]), jnp.pad(mask.astype(bool), pads)
+            f"nerfrpn_jax.data.batching.pad_batch(..., multiple={coarsest_stride}) -> {padded}")
 
 
 def downsample_mask(mask: jax.Array, stride: int | Sequence[int]) -> jax.Array:

@@ -134,7 +134,7 @@ class _Logger:
             log.setLevel(self.saved_level)
 
 
-def evaluate(
+def evaluate_train_state(
     predict_fn,
     replicated_state,
     info: input_pipeline.SplitInfo,
@@ -144,7 +144,8 @@ def evaluate(
     per_device: int,
     eval_config,
 ) -> dict:
-    """Proposals for every scene of ``info`` (pmapped ``predict_fn``) -> `evaluate_proposals`.
+    """The training state's proposals for every scene of ``info`` (pmapped ``predict_fn``)
+    scored by `evaluate_proposals`.
 
     In a multi-process run every process evaluates the whole split on its own devices (the
     same scenes, the same replicated parameters), so all processes get the same metrics and
@@ -462,7 +463,7 @@ class _Run:
         due = (every > 0 and done % every == 0) or (done == s.num_steps and ec.at_end)
         if s.eval_info is None or not due:
             return False
-        metrics = evaluate(self.p_predict, self.p_state, s.eval_info, s.source,
+        metrics = evaluate_train_state(self.p_predict, self.p_state, s.eval_info, s.source,
                            local_devices=self.local_devices, per_device=ec.batch_per_device, eval_config=ec)
         self.evaluations.append((done, metrics))
         headline = _headline(metrics)

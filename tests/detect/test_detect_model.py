@@ -90,7 +90,7 @@ def test_model_boxes_map_back_from_the_trained_scale(method):
     assert plan.scale == 0.5 and big.info["resample_scale"] == 0.5
     small_grid = np.asarray(resample_grid(grid, plan))
     small = inference.ModelMethod(method.model, input_scale=1.0).detect(
-        GridInput("small", small_grid, plan.output_frame(frame), "alpha"))
+        GridInput("small", small_grid, GridFrame((0.0, 0.0, 0.0), (6.4, 5.6, 3.2), (32, 28, 16)), "alpha"))
     assert len(big) == len(small) > 0
     np.testing.assert_allclose(big.boxes[:, :6], 2 * small.boxes[:, :6], rtol=1e-6)
     np.testing.assert_array_equal(big.boxes[:, 6], small.boxes[:, 6])

@@ -66,18 +66,19 @@ def test_upsampling_keeps_values():
     np.testing.assert_allclose(out[1::3, 1::3, 1::3][1:-1, 1:-1, 1:-1], grid[1:-1, 1:-1, 1:-1], atol=1e-5)
 
 
-def test_box_maps_are_inverse_and_keep_theta():
-    plan = plan_resampling((160, 120, 80), 64)
-    boxes = np.array([[80.0, 60.0, 20.0, 30.0, 10.0, 16.0, 0.7],
-                      [10.0, 5.0, 3.0, 2.0, 1.0, 1.0, -1.2]], np.float32)
-    out = plan.boxes_to_output(boxes)
-    np.testing.assert_allclose(out[:, :6], boxes[:, :6] * 0.4, rtol=1e-6)
-    np.testing.assert_array_equal(out[:, 6], boxes[:, 6])
-    np.testing.assert_allclose(plan.boxes_to_input(out), boxes, rtol=1e-6)
+def test_boxes_map_back_to_input_voxels_and_keep_theta():
+    plan = plan_resampling((160, 120, 80), 64)  # s = 0.4
+    resampled = np.array([[32.0, 24.0, 8.0, 12.0, 4.0, 6.4, 0.7],
+                          [4.0, 2.0, 1.2, 0.8, 0.4, 0.4, -1.2]], np.float32)
+    boxes = plan.boxes_to_input(resampled)
+    np.testing.assert_allclose(boxes[:, :6], [[80.0, 60.0, 20.0, 30.0, 10.0, 16.0],
+                                              [10.0, 5.0, 3.0, 2.0, 1.0, 1.0]], rtol=1e-6)
+    np.testing.assert_array_equal(boxes[:, 6], resampled[:, 6])
+    # the same world boxes: the resampled grid's voxels are 1 / 0.4 input voxels on the same box
     frame = GridFrame((-2.0, -1.5, 0.0), (2.0, 1.5, 2.0), (160, 120, 80))
-    out_frame = plan.output_frame(frame)
-    np.testing.assert_allclose(out_frame.voxel_to_world_boxes(out), frame.voxel_to_world_boxes(boxes),
-                               atol=1e-5)
+    resampled_frame = GridFrame((-2.0, -1.5, 0.0), (2.0, 1.5, 2.0), (64, 48, 32))
+    np.testing.assert_allclose(frame.voxel_to_world_boxes(boxes),
+                               resampled_frame.voxel_to_world_boxes(resampled), atol=1e-5)
 
 
 def test_one_scene_at_two_resolutions_gives_the_same_world_boxes():

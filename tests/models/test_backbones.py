@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from nerfrpn_jax.models.backbones import BACKBONES, FeatureExtractor, build_backbone
-from nerfrpn_jax.models.padding import downsample_mask, pad_to_multiple
+from nerfrpn_jax.models.padding import downsample_mask
 from nerfrpn_jax.models.swin import SwinBlock3D, window_partition, window_reverse
 
 PAPER_INPUT = jax.ShapeDtypeStruct((1, 160, 160, 160, 4), jnp.float32)
@@ -79,7 +79,8 @@ def test_paper_size_counts_and_shapes_exact(name):
 @pytest.mark.parametrize("name", sorted(SMALL))
 def test_small_variant_real_forward_non_cubic(name):
     grid = jnp.asarray(np.random.default_rng(0).random((1, 64, 48, 32, 4)), jnp.float32)
-    grid, mask = pad_to_multiple(grid, None, 32)
+    grid = jnp.pad(grid, ((0, 0), (0, 0), (0, 16), (0, 0), (0, 0)))  # L 48 -> 64, zeros at the high end
+    mask = jnp.zeros(grid.shape[:4], bool).at[:, :, :48].set(True)
     assert grid.shape == (1, 64, 64, 32, 4)
     # the lax lowering keeps the compile small; lowerings are checked in test_conv3d.py
     model = FeatureExtractor(name, SMALL[name], fpn_channels=16, lowering="lax")
@@ -209,13 +210,7 @@ def test_swin_padded_tokens_are_not_attended():
     np.testing.assert_allclose(full[:, :4], forward(x[:, :4]), rtol=1e-5, atol=1e-5)
 
 
-def test_pad_to_multiple_and_downsample_mask():
-    grid = jnp.ones((2, 33, 10, 64, 3))
-    mask = jnp.ones((2, 33, 10, 64), bool).at[1, 0, 0, 0].set(False)
-    padded, pmask = pad_to_multiple(grid, mask, 32)
-    assert padded.shape == (2, 64, 32, 64, 3) and pmask.shape == (2, 64, 32, 64)
-    assert float(padded[:, 33:].sum()) == 0 and float(padded[:, :33, :10].sum()) == 2 * 33 * 10 * 64 * 3
-    assert int(pmask.sum()) == 2 * 33 * 10 * 64 - 1
+def test_downsample_mask_matches_a_loop():
     rng = np.random.default_rng(0)
     m = rng.random((1, 9, 7, 5)) < 0.1
     for s in (2, 3, 4):
@@ -225,7 +220,3 @@ def test_pad_to_multiple_and_downsample_mask():
         for i, j, k in itertools.product(*map(range, cells)):
             want[0, i, j, k] = m[0, i * s:(i + 1) * s, j * s:(j + 1) * s, k * s:(k + 1) * s].any()
         np.testing.assert_array_equal(got, want)
-    with pytest.raises(ValueError, match="mask shape"):
-        pad_to_multiple(grid, mask[:, :5])
-    with pytest.raises(ValueError, match="expected grid"):
-        pad_to_multiple(grid[0])

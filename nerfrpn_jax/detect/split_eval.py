@@ -1,5 +1,5 @@
-"""`nerfrpn eval`: proposals of a method on one split of a dataset, scored by the paper's
-protocol (`nerfrpn_jax.evaluation.evaluate_proposals`).
+"""`nerfrpn eval`: a detection method evaluated on one split of a dataset, scored by the
+paper's protocol (`nerfrpn_jax.evaluation.evaluate_proposals`).
 
 Every scene of the split is loaded with `nerfrpn_jax.data.layout.load_scene` (any
 directory in the released layout, boxes in voxels), detected by a method
@@ -29,7 +29,7 @@ def _run_seconds(timings: dict) -> float:
     return float(sum(v for k, v in timings.items() if not k.endswith("_compile")))
 
 
-def evaluate_split(
+def evaluate_method_on_split(
     method,
     data_root,
     split_file,
@@ -122,7 +122,7 @@ def evaluate_split(
 
 
 def format_per_scene(metrics: dict) -> str:
-    """A text table of the per-scene rows of `evaluate_split`."""
+    """A text table of the per-scene rows of `evaluate_method_on_split`."""
     tags = [threshold_tag(t) for t in metrics["iou_thresholds"]]
     header = ["scene", "grid", "GT", "proposals", *(f"R@{int(t) / 100:.2f}" for t in tags), "seconds"]
     rows = []
