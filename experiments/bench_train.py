@@ -54,7 +54,8 @@ def run_child(case: str, data_root: str, steps: int) -> dict:
     from nerfrpn_jax.train import step as step_lib
     from nerfrpn_jax.train.cli import resolve_config
     from nerfrpn_jax.train.model import build_trainable
-    from nerfrpn_jax.train.state import count_parameters, create_train_state, replicate
+    from nerfrpn_jax.models.parameters import count_parameters
+    from nerfrpn_jax.train.state import create_train_state, replicate
 
     spec = CASES[case]
     overrides = [("data.root", data_root), ("train.batch_size", str(spec["batch"])),

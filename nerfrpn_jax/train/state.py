@@ -103,6 +103,3 @@ def unreplicate_to_host(tree):
 
     return jax.tree.map(first, tree)
 
-
-def count_parameters(params) -> int:
-    return int(sum(np.prod(np.shape(x)) for x in jax.tree.leaves(params)))

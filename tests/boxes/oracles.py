@@ -86,3 +86,22 @@ def near_pairs(rng, n):
 
 
 __all__ = ["Polygon", "shapely"]
+
+
+def same_physical_boxes(a, b, tol):
+    """True when (N, 7) boxes a and b describe the same cuboids (float64 numpy oracle, blind to
+    the (w, l, theta) symmetries): equal z-ranges and the same 4 BEV corners in any order."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+
+    def corners(x):
+        c, s = np.cos(x[:, 6]), np.sin(x[:, 6])
+        sx = np.array([-1, 1, 1, -1]) * 0.5
+        sy = np.array([-1, -1, 1, 1]) * 0.5
+        px = x[:, :1] + c[:, None] * sx * x[:, 3:4] - s[:, None] * sy * x[:, 4:5]
+        py = x[:, 1:2] + s[:, None] * sx * x[:, 3:4] + c[:, None] * sy * x[:, 4:5]
+        return np.stack([px, py], -1)
+
+    dist = np.linalg.norm(corners(a)[:, :, None] - corners(b)[:, None], axis=-1).min(-1)
+    scale = np.maximum(np.abs(b[:, 3:6]).max(-1), 1.0)
+    z_ok = np.allclose(a[:, [2, 5]], b[:, [2, 5]], atol=tol * scale.max())
+    return bool(z_ok and np.all(dist.max(-1) <= tol * scale))

@@ -10,37 +10,16 @@ from nerfrpn_jax.models import anchor_head as ah
 from nerfrpn_jax.models import anchor_targets as at
 from nerfrpn_jax.models import anchors as an
 from nerfrpn_jax.models import box_coder
+from nerfrpn_jax.models.parameters import count_parameters
+from tests.boxes.oracles import same_physical_boxes
 
 SHAPES = [(4, 4, 2), (2, 2, 1), (1, 1, 1), (1, 1, 1)]
-
-
-def same_physical_boxes(a, b, tol):
-    """True when (N, 7) boxes a and b describe the same cuboids (float64 numpy oracle, blind to
-    the (w, l, theta) symmetries): equal z-ranges and the same 4 BEV corners in any order."""
-    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
-
-    def corners(x):
-        c, s = np.cos(x[:, 6]), np.sin(x[:, 6])
-        sx = np.array([-1, 1, 1, -1]) * 0.5
-        sy = np.array([-1, -1, 1, 1]) * 0.5
-        px = x[:, :1] + c[:, None] * sx * x[:, 3:4] - s[:, None] * sy * x[:, 4:5]
-        py = x[:, 1:2] + s[:, None] * sx * x[:, 3:4] + c[:, None] * sy * x[:, 4:5]
-        return np.stack([px, py], -1)
-
-    dist = np.linalg.norm(corners(a)[:, :, None] - corners(b)[:, None], axis=-1).min(-1)
-    scale = np.maximum(np.abs(b[:, 3:6]).max(-1), 1.0)
-    z_ok = np.allclose(a[:, [2, 5]], b[:, [2, 5]], atol=tol * scale.max())
-    return bool(z_ok and np.all(dist.max(-1) <= tol * scale))
-
-
-def _param_count(tree):
-    return sum(int(np.prod(x.shape)) for x in jax.tree.leaves(tree))
 
 
 def test_param_count_at_paper_width():
     feats = [jax.ShapeDtypeStruct((1, n, n, n, 256), jnp.float32) for n in (4, 2, 1, 1)]
     shapes = jax.eval_shape(ah.AnchorHead(width=256).init, jax.random.key(0), feats)
-    assert _param_count(shapes) == 7_108_981
+    assert count_parameters(shapes) == 7_108_981
 
 
 def test_forward_shapes_and_init():

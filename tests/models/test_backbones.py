@@ -10,6 +10,7 @@ import pytest
 
 from nerfrpn_jax.models.backbones import BACKBONES, FeatureExtractor, build_backbone
 from nerfrpn_jax.models.padding import downsample_mask
+from nerfrpn_jax.models.parameters import count_parameters
 from nerfrpn_jax.models.swin import SwinBlock3D, window_partition, window_reverse
 
 PAPER_INPUT = jax.ShapeDtypeStruct((1, 160, 160, 160, 4), jnp.float32)
@@ -28,10 +29,6 @@ SMALL = {
     "resnet50": dict(width_mult=0.25, depth_mult=0.34),
     "swin_s": dict(width_mult=0.25, depth_mult=0.12),
 }
-
-
-def _count(tree):
-    return sum(int(np.prod(x.shape)) for x in jax.tree.leaves(tree))
 
 
 def _random_variables(init, *args, seed=0):
@@ -62,8 +59,8 @@ def test_paper_size_counts_and_shapes_exact(name):
     model = FeatureExtractor(name)
     variables = jax.eval_shape(model.init, jax.random.key(0), PAPER_INPUT)
     backbone_count, fpn_count = PAPER_COUNTS[name]
-    assert _count(variables["params"]["backbone"]) == backbone_count
-    assert _count(variables["params"]["fpn"]) == fpn_count
+    assert count_parameters(variables["params"]["backbone"]) == backbone_count
+    assert count_parameters(variables["params"]["fpn"]) == fpn_count
     assert set(variables) == ({"params", "batch_stats"} if name != "swin_s" else {"params"})
     outs = jax.eval_shape(model.apply, variables, PAPER_INPUT)
     assert [o.shape for o in outs] == [(1, n, n, n, 256) for n in (40, 20, 10, 5)]

@@ -10,39 +10,18 @@ import pytest
 from nerfrpn_jax.boxes import box_corners_bev
 from nerfrpn_jax.models import fcos_head as fh
 from nerfrpn_jax.models import fcos_targets as ft
+from nerfrpn_jax.models.parameters import count_parameters
+from tests.boxes.oracles import same_physical_boxes
 
 SHAPES = [(8, 8, 4), (4, 4, 2), (2, 2, 1), (1, 1, 1)]
 STRIDES = (4, 8, 16, 32)
-
-
-def same_physical_boxes(a, b, tol):
-    """True when (N, 7) boxes a and b describe the same cuboids (float64 numpy oracle, blind to
-    the (w, l, theta) symmetries): equal z-ranges and the same 4 BEV corners in any order."""
-    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
-
-    def corners(x):
-        c, s = np.cos(x[:, 6]), np.sin(x[:, 6])
-        sx = np.array([-1, 1, 1, -1]) * 0.5
-        sy = np.array([-1, -1, 1, 1]) * 0.5
-        px = x[:, :1] + c[:, None] * sx * x[:, 3:4] - s[:, None] * sy * x[:, 4:5]
-        py = x[:, 1:2] + s[:, None] * sx * x[:, 3:4] + c[:, None] * sy * x[:, 4:5]
-        return np.stack([px, py], -1)
-
-    dist = np.linalg.norm(corners(a)[:, :, None] - corners(b)[:, None], axis=-1).min(-1)
-    scale = np.maximum(np.abs(b[:, 3:6]).max(-1), 1.0)
-    z_ok = np.allclose(a[:, [2, 5]], b[:, [2, 5]], atol=tol * scale.max())
-    return bool(z_ok and np.all(dist.max(-1) <= tol * scale))
-
-
-def _param_count(tree):
-    return sum(int(np.prod(x.shape)) for x in jax.tree.leaves(tree))
 
 
 @pytest.mark.parametrize("num_scales,expected", [(None, 14_231_054), (5, 14_231_055)])
 def test_param_count_at_paper_width(num_scales, expected):
     feats = [jax.ShapeDtypeStruct((1, n, n, n, 256), jnp.float32) for n in (4, 2, 1, 1)]
     head = fh.FCOSHead(width=256, num_scales=num_scales)
-    assert _param_count(jax.eval_shape(head.init, jax.random.key(0), feats)) == expected
+    assert count_parameters(jax.eval_shape(head.init, jax.random.key(0), feats)) == expected
 
 
 def test_group_norm_rule():

@@ -14,7 +14,8 @@ from nerfrpn_jax.train import optim
 from nerfrpn_jax.train import step as step_lib
 from nerfrpn_jax.train.config_utils import load_config
 from nerfrpn_jax.train.model import build_trainable
-from nerfrpn_jax.train.state import count_parameters, create_train_state
+from nerfrpn_jax.models.parameters import count_parameters
+from nerfrpn_jax.train.state import create_train_state
 
 # Backbone + FPN parameter counts documented in nerfrpn_jax/models/backbones.py (4 input
 # channels), and the heads' at width 256 with 4 convs (anchor_head.py, fcos_head.py).
