@@ -2,10 +2,19 @@
 
   nerfrpn train --config configs/fcos_swin_s.py --workdir runs/fcos_swin_s --config.data.root=DATA
   nerfrpn train --config configs/fcos_swin_s.py:hypersim ...  (front3d (default), hypersim, scannet)
+
+The hyperparameters shared by all six paper variants are in configs/paper_defaults.py.
 """
 
-from nerfrpn_jax.train.presets import paper_config
+import ml_collections
+import paper_defaults
 
 
 def get_config(preset: str = "front3d"):
-    return paper_config("fcos", "swin_s", preset)
+    c = paper_defaults.base_config(preset)
+    c.name = "fcos_swin_s"
+    c.model.head = "fcos"
+    c.model.backbone = "swin_s"
+    c.model.backbone_kwargs = ml_collections.ConfigDict(dict(width_mult=1.0, depth_mult=1.0,
+                                                             drop_path_rate=0.1))  # stochastic depth
+    return c

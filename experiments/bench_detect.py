@@ -37,6 +37,8 @@ import numpy as np
 
 from nerfrpn_jax import files
 
+CONFIGS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs")
+
 CASES = ("sampling_64", "threshold_64", "cpu_model_64", "sampling_160", "threshold_160", "cpu_model_160",
          "paper_vgg19_fcos_160")
 QUICK_CASES = ("sampling_32", "threshold_32", "cpu_model_32")
@@ -60,19 +62,19 @@ def _median(values):
 def bench_model(case: str, repeats: int) -> dict:
     from nerfrpn_jax.detect import inference
     from nerfrpn_jax.testing import random_model
-    from nerfrpn_jax.train.presets import cpu_config, paper_config
+    from nerfrpn_jax.train.config_utils import load_config
     from nerfrpn_jax.train.trained_model import ShippedModelMissing, load_model
 
     max_res = int(case.rsplit("_", 1)[1])
     weights = "random"
     if case.startswith("paper"):
-        model = random_model(paper_config("fcos", "vgg19", "front3d"))
+        model = random_model(load_config(os.path.join(CONFIGS, "fcos_vgg19.py:front3d")))
     else:
         try:
             model = load_model(None)
             weights = f"shipped ({model.path})"
         except ShippedModelMissing:
-            model = random_model(cpu_config("fcos", "vgg19"))
+            model = random_model(load_config(os.path.join(CONFIGS, "synth_fcos_tiny.py")))
     method = inference.ModelMethod(model)
     item = room(max_res)
     first = method.detect(item)

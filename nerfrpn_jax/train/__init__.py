@@ -1,7 +1,8 @@
 """Training: configs, input pipeline, optimizer, pmapped train step, checkpoints, the loop.
 
 Modules: `config_utils` (config files and ``--config.KEY=VALUE`` overrides), `presets`
-(paper defaults shared by configs/*.py), `input_pipeline` (seeded data order, padding,
+(the config schema, `check_config` and the named dataset presets; the values are in
+configs/*.py), `input_pipeline` (seeded data order, padding,
 device sharding), `optim` (clipped AdamW + one-cycle), `state` (TrainState, the model
 interface), `model` (a detector from the config as a `TrainableModel`), `step` (jit/pmap
 train step with the non-finite guard), `checkpoint` (the checkpoint format: orbax latest +

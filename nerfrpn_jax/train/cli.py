@@ -75,11 +75,17 @@ def register(subparsers) -> None:
 
 
 def resolve_config(spec: str, overrides):
-    """load_config + apply_overrides, locked against new keys."""
-    from nerfrpn_jax.train.config_utils import apply_overrides, load_config
+    """load_config + apply_overrides + the schema check (`presets.check_config`), locked
+    against new keys."""
+    from nerfrpn_jax.train.config_utils import ConfigError, apply_overrides, load_config
+    from nerfrpn_jax.train.presets import check_config
 
     config = load_config(spec)
     apply_overrides(config, overrides)
+    try:
+        check_config(config)
+    except ValueError as e:
+        raise ConfigError(f"{spec}: {e}") from None
     config.lock()
     return config
 

@@ -2,7 +2,9 @@
 
 A config file is a Python file with ``get_config(arg=None) -> ml_collections.ConfigDict``
 (flax examples / big_vision style). ``load_config("configs/fcos_vgg19.py:hypersim")`` loads the
-file and calls ``get_config("hypersim")``; without ``:arg`` it calls ``get_config()``.
+file and calls ``get_config("hypersim")``; without ``:arg`` it calls ``get_config()``. A config
+file may import the modules beside it by name (``import paper_defaults``): its folder is
+first on ``sys.path`` while it loads, and those modules are forgotten afterwards.
 
 Overrides use the ml_collections command-line form, ``--config.optim.lr=1e-4`` or
 ``--config.optim.lr 1e-4``. The value is parsed against the type of the field it replaces
@@ -50,21 +52,34 @@ def load_config(spec: str) -> ml_collections.ConfigDict:
     path, arg = _split_spec(spec)
     if not path.is_file():
         raise ConfigError(f"config file {path} not found (from --config {spec!r})")
+    folder = str(path.resolve().parent)
     module_name = f"nerfrpn_config_{abs(hash(str(path.resolve())))}"
     module_spec = importlib.util.spec_from_file_location(module_name, path)
     module = importlib.util.module_from_spec(module_spec)
     sys.modules[module_name] = module
+    sys.path.insert(0, folder)
     try:
         module_spec.loader.exec_module(module)
+        get_config = getattr(module, "get_config", None)
+        if get_config is None:
+            raise ConfigError(f"config file {path} defines no get_config()")
+        config = get_config(arg) if arg is not None else get_config()
     finally:
         sys.modules.pop(module_name, None)
-    get_config = getattr(module, "get_config", None)
-    if get_config is None:
-        raise ConfigError(f"config file {path} defines no get_config()")
-    config = get_config(arg) if arg is not None else get_config()
+        sys.path.remove(folder)
+        _forget_modules_in(folder)
     if not isinstance(config, ml_collections.ConfigDict):
         raise ConfigError(f"{path}: get_config() returned {type(config).__name__}, expected a ConfigDict")
     return config
+
+
+def _forget_modules_in(folder: str) -> None:
+    """Drops the modules loaded from ``folder`` (a config file's siblings) from sys.modules, so
+    that a config file elsewhere with a sibling of the same name gets its own."""
+    for name, module in list(sys.modules.items()):
+        file = getattr(module, "__file__", None)
+        if file and str(Path(file).resolve().parent) == folder:
+            del sys.modules[name]
 
 
 def _split_spec(spec: str) -> tuple[Path, str | None]:

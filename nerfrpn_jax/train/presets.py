@@ -1,9 +1,9 @@
-"""Default configs shared by configs/*.py: the paper's hyperparameters and dataset presets.
+"""The config schema of `nerfrpn train`: named dataset presets and the check of a config.
 
-`paper_config(head, backbone, preset)` returns the full ml_collections config of one paper
-variant ({anchor, fcos} x {vgg19, resnet50, swin_s}) with every training hyperparameter of
-the released scripts (reference notes, section 8) as its default; `cpu_config` shrinks one
-to a size a 2-core CPU trains in minutes (the synthetic benchmark).
+The values live in the config files (configs/*.py, the paper's shared ones in
+configs/paper_defaults.py); the package holds what a config must contain (`SCHEMA`, checked
+by `check_config`) and the dataset presets a config file takes by name
+(``configs/NAME.py:PRESET`` calls ``get_config(PRESET)``, which uses `data_config`).
 
 Dataset presets (``config.data``; the data in the released layout, boxes in voxels):
 
@@ -18,14 +18,10 @@ synth       64       (file)     ``nerfrpn data synth`` output, records ``alpha``
 
 ``max_res`` is the grids' longest side: training warns when the data's differs (a preset that
 does not match the data; the batch shape itself is computed from the data). An empty
-``density`` uses the convention recorded in each file. Where the paper and the
-released scripts differ both values are noted and the paper's is the default (NMS IoU 0.1;
-the released scripts use 0.3).
+``density`` uses the convention recorded in each file.
 """
 
 from __future__ import annotations
-
-import math
 
 import ml_collections
 from ml_collections import config_dict
@@ -64,126 +60,43 @@ def data_config(preset: str) -> ml_collections.ConfigDict:
     ))
 
 
-def paper_config(head: str, backbone: str, preset: str = "front3d") -> ml_collections.ConfigDict:
-    """The paper variant ``head`` x ``backbone`` on dataset ``preset`` (module docstring)."""
-    if head not in HEADS:
-        raise ValueError(f"unknown head {head!r}; choose one of {', '.join(HEADS)}")
-    if backbone not in BACKBONES:
-        raise ValueError(f"unknown backbone {backbone!r}; choose one of {', '.join(BACKBONES)}")
-    c = ml_collections.ConfigDict()
-    c.name = f"{head}_{backbone}"
-    c.seed = 0  # parameter initialisation and the augmentation / dropout stream
-
-    c.data = data_config(preset)
-
-    c.augment = ml_collections.ConfigDict(dict(
-        enabled=True,
-        p_flip=0.5,  # each of flip x, flip y
-        p_rot90=0.5,  # rot90 about z (batches are then padded square in W, L)
-        p_rotate=0.5,  # small rotation + scale about the grid centre
-        max_angle_deg=10.0,  # U(-pi/18, pi/18)
-        scale_min=0.9,
-        scale_max=1.1,
-    ))
-
-    backbone_kwargs = dict(width_mult=1.0, depth_mult=1.0)
-    if backbone == "vgg19":
-        # stride-2 stem: strides 4/8/16/32 (the reference drops it below 160^3, we never do silently)
-        backbone_kwargs["stem"] = True
-    if backbone == "swin_s":
-        backbone_kwargs["drop_path_rate"] = 0.1
-    c.model = ml_collections.ConfigDict(dict(
-        head=head,
-        backbone=backbone,
-        backbone_kwargs=backbone_kwargs,
-        fpn_channels=256,
-        head_convs=4,
-        lowering="auto",  # conv lowering (nerfrpn_jax.models.conv3d)
-        mixed_precision=False,  # bf16 operands, f32 accumulation
-        remat=False,  # rematerialise backbone stages in the backward pass
-    ))
-
-    c.fcos = ml_collections.ConfigDict(dict(
-        size_ranges=((-1.0, 16.0), (16.0, 32.0), (32.0, 64.0), (64.0, math.inf)),  # voxels, max distance
-        center_radius=1.5,  # strides
-        focal_alpha=0.25,
-        focal_gamma=2.0,
-        reg_loss="iou",  # -log((I + 1) / (U + 1)) on rotated 3D boxes
-        reg_weight=1.0,  # lambda of paper eq. 6
-    ))
-    c.anchor = ml_collections.ConfigDict(dict(
-        sizes=(8.0, 16.0, 32.0, 64.0),  # voxels, one per level
-        pos_iou=0.35,
-        neg_iou=0.2,
-        num_samples=256,  # anchors sampled per scene
-        positive_fraction=0.5,
-        reg_loss="smooth_l1",
-        smooth_l1_beta=1.0 / 9.0,
-        reg_weight=5.0,  # lambda of paper eq. 3
-    ))
-    c.postprocess = ml_collections.ConfigDict(dict(
-        pre_nms_top_k=2500,  # per level
-        post_nms_top_k=2500,
-        nms_iou=0.1,  # paper; the released scripts use 0.3
-        min_size=1e-3,  # voxels
-        score_threshold=0.0,
-    ))
-
-    c.optim = ml_collections.ConfigDict(dict(
-        lr=3e-4,  # peak of the one-cycle schedule
-        weight_decay=1e-3,
-        b1=0.9,
-        b2=0.999,
-        eps=1e-8,
-        schedule="one_cycle",  # or "constant"
-        warmup_fraction=0.3,
-        div_factor=25.0,  # start lr = lr / 25
-        final_div_factor=1e4,  # end lr = start lr / 1e4 (PyTorch OneCycleLR)
-        grad_clip_norm=0.1,  # global L2 norm; <= 0 disables
-    ))
-
-    c.train = ml_collections.ConfigDict(dict(
-        num_epochs=200,
-        num_steps=0,  # > 0 overrides num_epochs
-        batch_size=8,  # global, split over all devices of all processes
-        log_every_steps=10,
-        checkpoint_every_steps=200,
-        keep_checkpoints=2,
-        max_consecutive_nonfinite=5,  # stop the run after this many skipped steps in a row
-        # warm start: parameters and batch-norm statistics of a detector checkpoint (a workdir,
-        # a checkpoints/{best,latest}/<step> folder, or "shipped"); fresh optimizer, step 0
-        init_from="",
-    ))
-
-    c.eval = ml_collections.ConfigDict(dict(
-        every_epochs=10,  # 0 = no periodic evaluation
-        at_end=True,
-        batch_per_device=1,
-        top_ks=(300, 1000, 2500),
-        iou_thresholds=(0.25, 0.5),
-        best_metric="recall_50",
-    ))
-    return c
+# Every group of a training config and the keys it must hold (``model.backbone_kwargs`` is
+# the backbone's own keyword arguments; any other key is allowed and ignored).
+SCHEMA = {
+    "": ("name", "seed"),
+    "data": ("preset", "root", "split_file", "train_split", "eval_split", "density", "max_res",
+             "pad_multiple", "pad_shape", "max_boxes", "shuffle_seed", "cache_scenes", "prefetch", "workers"),
+    "augment": ("enabled", "p_flip", "p_rot90", "p_rotate", "max_angle_deg", "scale_min", "scale_max"),
+    "model": ("head", "backbone", "backbone_kwargs", "fpn_channels", "head_convs", "lowering",
+              "mixed_precision", "remat"),
+    "fcos": ("size_ranges", "center_radius", "focal_alpha", "focal_gamma", "reg_loss", "reg_weight"),
+    "anchor": ("sizes", "pos_iou", "neg_iou", "num_samples", "positive_fraction", "reg_loss",
+               "smooth_l1_beta", "reg_weight"),
+    "postprocess": ("pre_nms_top_k", "post_nms_top_k", "nms_iou", "min_size", "score_threshold"),
+    "optim": ("lr", "weight_decay", "b1", "b2", "eps", "schedule", "warmup_fraction", "div_factor",
+              "final_div_factor", "grad_clip_norm"),
+    "train": ("num_epochs", "num_steps", "batch_size", "log_every_steps", "checkpoint_every_steps",
+              "keep_checkpoints", "max_consecutive_nonfinite", "init_from"),
+    "eval": ("every_epochs", "at_end", "batch_per_device", "top_ks", "iou_thresholds", "best_metric"),
+}
 
 
-def cpu_config(head: str = "fcos", backbone: str = "vgg19") -> ml_collections.ConfigDict:
-    """A CPU-sized variant for the synthetic benchmark: narrow and shallow backbone, 64^3 data,
-    batch 2, short schedule, few proposals. Architecture and losses are the paper's."""
-    c = paper_config(head, backbone, "synth")
-    c.name = f"synth_{head}_{backbone}_tiny"
-    c.model.backbone_kwargs.width_mult = 0.125
-    c.model.backbone_kwargs.depth_mult = 0.5
-    c.model.fpn_channels = 32
-    c.model.head_convs = 2
-    c.data.cache_scenes = 256
-    c.train.batch_size = 2
-    c.train.num_epochs = 0
-    c.train.num_steps = 200
-    c.train.log_every_steps = 10
-    c.train.checkpoint_every_steps = 50
-    c.eval.every_epochs = 5
-    c.eval.top_ks = (50, 100, 300)
-    c.postprocess.pre_nms_top_k = 300
-    c.postprocess.post_nms_top_k = 300
-    c.anchor.num_samples = 64
-    return c
+def check_config(config) -> None:
+    """Raises ValueError naming every `SCHEMA` key the config lacks, or an unknown head,
+    backbone or dataset preset."""
+    missing = []
+    for group, keys in SCHEMA.items():
+        node = config.get(group) if group else config
+        if node is None:
+            missing.append(group)
+            continue
+        missing += [f"{group}.{k}" if group else k for k in keys if k not in node]
+    if missing:
+        raise ValueError(f"the config lacks {', '.join(missing)} (schema: nerfrpn_jax.train.presets.SCHEMA)")
+    if config.model.head not in HEADS:
+        raise ValueError(f"unknown head {config.model.head!r}; choose one of {', '.join(HEADS)}")
+    if config.model.backbone not in BACKBONES:
+        raise ValueError(f"unknown backbone {config.model.backbone!r}; choose one of {', '.join(BACKBONES)}")
+    if config.data.preset not in DATASET_PRESETS:
+        raise ValueError(f"unknown dataset preset {config.data.preset!r}; choose one of "
+                         f"{', '.join(DATASET_PRESETS)}")

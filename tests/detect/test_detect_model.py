@@ -2,6 +2,7 @@
 format of `nerfrpn_jax.train` (config.json + orbax checkpoints/best/<step>)."""
 
 import json
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -21,9 +22,9 @@ TRAINED_MAX_RES = 32
 
 
 def tiny_config():
-    from nerfrpn_jax.train.presets import cpu_config
+    from nerfrpn_jax.train.config_utils import load_config
 
-    c = cpu_config("fcos", "vgg19")
+    c = load_config(str(Path(__file__).resolve().parents[2] / "configs" / "synth_fcos_tiny.py"))
     c.model.fpn_channels = 16
     c.model.head_convs = 1
     c.model.lowering = "lax"  # compiles fastest at this size

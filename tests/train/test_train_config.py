@@ -141,3 +141,35 @@ def test_write_config_and_differences(tmp_path):
     new = json.loads(write_config(c, tmp_path / "config.json").read_text())
     assert config_differences(old, new) == ["optim.lr: 0.0003 -> 0.001"]
     assert not list(tmp_path.glob(".*.tmp"))
+
+
+def _resolved_specs() -> dict:
+    return json.loads((Path(__file__).with_name("resolved_configs.json")).read_text())
+
+
+@pytest.mark.parametrize("spec", sorted(_resolved_specs()))
+def test_config_files_resolve_to_the_recorded_values(spec):
+    """Every config file (and dataset preset) resolves to the values recorded in
+    resolved_configs.json (written from the configs before they stated their own values);
+    a deliberate change to a config updates that file in the same commit."""
+    from nerfrpn_jax.train.config_utils import config_to_json
+    from nerfrpn_jax.train.presets import check_config
+
+    config = load_config(str(REPO / "configs" / spec))
+    check_config(config)
+    got = json.loads(config_to_json(config))
+    assert config_differences(_resolved_specs()[spec], got) == []
+
+
+def test_check_config_names_what_is_missing_or_unknown():
+    from nerfrpn_jax.train.presets import check_config
+
+    c = load_config(str(REPO / "configs" / "fcos_vgg19.py"))
+    del c.optim["lr"]
+    del c.eval["top_ks"]
+    with pytest.raises(ValueError, match=r"lacks optim\.lr, eval\.top_ks"):
+        check_config(c)
+    c = load_config(str(REPO / "configs" / "fcos_vgg19.py"))
+    c.model.backbone = "vgg16"
+    with pytest.raises(ValueError, match="unknown backbone 'vgg16'"):
+        check_config(c)
