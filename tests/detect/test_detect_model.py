@@ -2,6 +2,7 @@
 format of `nerfrpn_jax.train` (config.json + orbax checkpoints/best/<step>)."""
 
 import json
+import math
 from pathlib import Path
 
 import jax
@@ -104,23 +105,63 @@ def test_model_boxes_map_back_from_the_trained_scale(method):
     assert set(big.timings) >= {"resample", "backbone_head", "postprocess"}
 
 
-def test_postprocessing_equals_detector_predict(method):
-    """The separately compiled network + post-processing of `ModelMethod` give
-    `detector.predict`'s proposals (the stages are usually cached by the previous test)."""
-    from nerfrpn_jax.models.detector import predict
+def _sigmoid(x: float) -> float:
+    return 1.0 / (1.0 + math.exp(-x))
 
-    grid, _ = scene_grid((32, 28, 16))
-    frame = GridFrame((0.0, 0.0, 0.0), (3.2, 2.8, 1.6), (32, 28, 16))
-    got = method.detect(GridInput("a", grid, frame, "alpha"))
-    padded, mask = inference._pad(grid, 32, TRAINED_MAX_RES)
-    detector, variables = method.model.detector, method.model.variables
-    batch = {"grid": padded, "mask": mask, "sizes": np.array([[32.0, 28.0, 16.0]], np.float32)}
-    expected = jax.jit(lambda v, b: predict(detector, v, b))(variables, batch)
-    valid = np.asarray(expected["valid"][0])
-    order = np.argsort(-np.asarray(expected["scores"][0])[valid], kind="stable")
-    np.testing.assert_allclose(got.boxes, np.asarray(expected["boxes"][0])[valid][order],
-                               rtol=1e-5, atol=1e-5)
-    np.testing.assert_allclose(got.scores, np.asarray(expected["scores"][0])[valid][order], rtol=1e-6)
+
+def test_postprocessing_of_hand_built_head_outputs(method):
+    """`ModelMethod`'s post-processing stage on hand-set FCOS outputs of a 32^3 padded grid
+    whose last 4 x voxels are padding (scene 28 x 32 x 32), against proposals worked out by
+    hand (reference notes sections 5-6: locations i * stride + stride // 2, hull from the six
+    distances in strides, (alpha, beta) = (0.5, -0.5) an axis-aligned box and (0, 0) the
+    45-degree square inscribed in a square hull; score sqrt(sigmoid(cls) sigmoid(ctr))).
+    Every other location has zero distances (a zero-size box, dropped as tiny)."""
+    from tests.boxes.oracles import iou3d_shapely, same_physical_boxes
+
+    detector = method.model.detector
+    assert detector.strides == (4, 8, 16, 32) and detector.config.nms_iou == 0.3
+    shapes = [(8, 8, 8), (4, 4, 4), (2, 2, 2), (1, 1, 1)]
+    cls = [np.full((1, *sh), -10.0, np.float32) for sh in shapes]
+    ctr = [np.full((1, *sh), -10.0, np.float32) for sh in shapes]
+    box = [np.zeros((1, *sh, 8), np.float32) for sh in shapes]
+
+    def put(level, cell, cls_logit, ctr_logit, distances, offsets):
+        cls[level][(0, *cell)] = cls_logit
+        ctr[level][(0, *cell)] = ctr_logit
+        box[level][(0, *cell)] = (*distances, *offsets)
+
+    # A: level 0 at (10, 14, 6) voxels; hull (6, 8, 4)..(18, 20, 10), axis-aligned
+    put(0, (2, 3, 1), 4.0, 2.0, (1.0, 1.5, 0.5, 2.0, 1.5, 1.0), (0.5, -0.5))
+    # B: level 0 at (14, 14, 6), the same hull, lower score: suppressed by A (IoU 1)
+    put(0, (3, 3, 1), 3.0, 2.0, (2.0, 1.5, 0.5, 1.0, 1.5, 1.0), (0.5, -0.5))
+    # C: level 1 at (12, 20, 4); square hull (4, 12, 0)..(20, 28, 8) -> a 45-degree square
+    put(1, (1, 2, 0), 2.0, 1.0, (1.0, 1.0, 0.5, 1.0, 1.0, 0.5), (0.0, 0.0))
+    # D: level 2 at (8, 8, 8); hull x 8..72: centre x 40 outside the scene, dropped
+    put(2, (0, 0, 0), 5.0, 5.0, (0.0, 0.0, 0.0, 4.0, 0.5, 0.5), (0.5, -0.5))
+    # E: level 0 at (30, 2, 2), a cell of padding only (x 28..31): dropped though its box
+    # (hull x 10..34, centre 22) lies in the scene
+    put(0, (7, 0, 0), 6.0, 6.0, (5.0, 0.5, 0.5, 1.0, 0.5, 0.5), (0.5, -0.5))
+
+    a = np.array([12.0, 14.0, 7.0, 12.0, 12.0, 6.0, 0.0])
+    c = np.array([12.0, 20.0, 4.0, 16 / math.sqrt(2), 16 / math.sqrt(2), 8.0, math.pi / 4])
+    assert iou3d_shapely(a, c) < 0.3  # both survive NMS (240 / 1648 = 0.146 by hand)
+    outputs = [{"cls_logits": jnp.asarray(cl), "box": jnp.asarray(bx), "centerness_logits": jnp.asarray(ct)}
+               for cl, bx, ct in zip(cls, box, ctr)]
+    mask = jnp.zeros((1, 32, 32, 32), bool).at[:, :28].set(True)
+    sizes = jnp.asarray([[28.0, 32.0, 32.0]])
+    props, heat = jax.jit(method._post)(outputs, mask, sizes)
+    valid = np.asarray(props["valid"][0])
+    boxes, scores = np.asarray(props["boxes"][0])[valid], np.asarray(props["scores"][0])[valid]
+    order = np.argsort(-scores)
+    boxes, scores = boxes[order], scores[order]
+    np.testing.assert_allclose(scores, [math.sqrt(_sigmoid(4.0) * _sigmoid(2.0)),
+                                        math.sqrt(_sigmoid(2.0) * _sigmoid(1.0))], rtol=1e-5)
+    assert same_physical_boxes(boxes, np.stack([a, c]), 1e-4), boxes
+    # the level-0 heat map: max over z of sigmoid(cls), 0 on padding-only cells
+    heat = np.asarray(heat[0])
+    assert heat.shape == (8, 8) and heat[7, 0] == 0.0
+    np.testing.assert_allclose([heat[2, 3], heat[3, 3], heat[0, 0]],
+                               [_sigmoid(4.0), _sigmoid(3.0), _sigmoid(-10.0)], rtol=1e-5)
 
 
 def test_detect_cli_with_a_checkpoint(checkpoint, tmp_path, capsys):
