@@ -46,8 +46,8 @@ def load_config(spec: str) -> ml_collections.ConfigDict:
     """Loads ``path.py`` or ``path.py:arg`` and returns its ``get_config([arg])``.
 
     Raises:
-      ConfigError: the file does not exist, has no ``get_config``, or it does not return a
-        ConfigDict.
+      ConfigError: the file does not exist, imports a module that is not there, has no
+        ``get_config``, or it does not return a ConfigDict.
     """
     path, arg = _split_spec(spec)
     if not path.is_file():
@@ -59,7 +59,11 @@ def load_config(spec: str) -> ml_collections.ConfigDict:
     sys.modules[module_name] = module
     sys.path.insert(0, folder)
     try:
-        module_spec.loader.exec_module(module)
+        try:
+            module_spec.loader.exec_module(module)
+        except ModuleNotFoundError as e:
+            raise ConfigError(f"config file {path}: {e} (a config's sibling modules, such as "
+                              "paper_defaults.py, must sit in its folder)") from None
         get_config = getattr(module, "get_config", None)
         if get_config is None:
             raise ConfigError(f"config file {path} defines no get_config()")

@@ -173,3 +173,18 @@ def test_check_config_names_what_is_missing_or_unknown():
     c.model.backbone = "vgg16"
     with pytest.raises(ValueError, match="unknown backbone 'vgg16'"):
         check_config(c)
+
+
+def test_config_files_import_their_own_siblings(tmp_path):
+    """Two config folders with a sibling module of the same name each get their own, and a
+    missing sibling is a ConfigError naming it."""
+    for value in (1, 2):
+        folder = tmp_path / f"c{value}"
+        folder.mkdir()
+        (folder / "shared_base.py").write_text(f"VALUE = {value}\n")
+        (folder / "cfg.py").write_text("import ml_collections\nimport shared_base\n\n\ndef get_config():\n"
+                                       "    return ml_collections.ConfigDict(dict(value=shared_base.VALUE))\n")
+    assert [load_config(str(tmp_path / f"c{v}" / "cfg.py")).value for v in (1, 2, 1)] == [1, 2, 1]
+    (tmp_path / "c1" / "shared_base.py").unlink()
+    with pytest.raises(ConfigError, match="No module named 'shared_base'"):
+        load_config(str(tmp_path / "c1" / "cfg.py"))
