@@ -97,7 +97,8 @@ def make_method(args):
         config = ThresholdConfig(**{k: v for k, v in overrides.items() if v is not None},
                                  remove_structure=not args.keep_structure)
         return ThresholdMethod(config)
-    from nerfrpn_jax.detect.inference import ModelMethod, load_model
+    from nerfrpn_jax.detect.inference import ModelMethod
+    from nerfrpn_jax.train.trained_model import load_model
 
     return ModelMethod(load_model(args.checkpoint), input_scale=args.input_scale)
 
@@ -108,14 +109,15 @@ def _fail(command: str, error: Exception) -> int:
 
 
 def run_eval(args: argparse.Namespace) -> int:
-    from nerfrpn_jax.detect.evaluate import evaluate_split, format_per_scene
+    from nerfrpn_jax.detect.split_eval import evaluate_method_on_split, format_per_scene
     from nerfrpn_jax import files
     from nerfrpn_jax.evaluation import format_table
 
     try:
         method = make_method(args)
-        metrics = evaluate_split(method, args.data_root, args.split_file, args.split, density=args.density,
-                                 progress=not args.quiet, max_scenes=args.max_scenes)
+        metrics = evaluate_method_on_split(method, args.data_root, args.split_file, args.split,
+                                           density=args.density, progress=not args.quiet,
+                                           max_scenes=args.max_scenes)
     except (ValueError, FileNotFoundError) as e:
         return _fail("eval", e)
     described = metrics["method"]
@@ -136,7 +138,7 @@ def run_detect(args: argparse.Namespace) -> int:
     try:
         method = make_method(args)
         if args.features:
-            item = sources.load_features(args.features, args.density)
+            item = sources.grid_from_features(args.features, args.density)
             proposals = method.detect(item)
         else:
             if args.density:
@@ -204,7 +206,7 @@ def write_outputs(out_dir, item, proposals, *, top_k: int = 20, export_top_k: in
 
 def save_sampled_grid(path, item) -> str:
     """Writes a sampled grid as a features .npz (alpha density) so `--features` can reuse it."""
-    from nerfrpn_jax.nerf.cli import write_features
+    from nerfrpn_jax.nerf.grid_export import write_features
 
     return str(write_features(str(path), item.grid, item.frame, "alpha", item.gt_boxes))
 

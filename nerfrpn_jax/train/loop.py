@@ -41,6 +41,7 @@ import numpy as np
 
 from nerfrpn_jax.train import config_utils, input_pipeline, optim
 from nerfrpn_jax.train import step as step_lib
+from nerfrpn_jax.train.checkpoint import CONFIG_FILE, RunCheckpoints
 from nerfrpn_jax.train.state import (
     TrainableModel,
     TrainState,
@@ -130,7 +131,7 @@ class _Logger:
             log.setLevel(self.saved_level)
 
 
-def evaluate(
+def evaluate_train_state(
     predict_fn,
     replicated_state,
     info: input_pipeline.SplitInfo,
@@ -140,7 +141,8 @@ def evaluate(
     per_device: int,
     eval_config,
 ) -> dict:
-    """Proposals for every scene of ``info`` (pmapped ``predict_fn``) -> `evaluate_proposals`.
+    """The training state's proposals for every scene of ``info`` (pmapped ``predict_fn``)
+    scored by `evaluate_proposals`.
 
     In a multi-process run every process evaluates the whole split on its own devices (the
     same scenes, the same replicated parameters), so all processes get the same metrics and
@@ -268,8 +270,6 @@ def train(
       TrainSetupError: a config, workdir or batch geometry that cannot work (clear message).
       nerfrpn_jax.data.layout.DatasetError: missing or malformed data.
     """
-    from nerfrpn_jax.train.checkpoint import RunCheckpoints
-
     if not config.data.root:
         raise TrainSetupError("set the dataset directory: --config.data.root=DIR")
     # pmap over all devices of all processes unless a (single-process) subset is asked for:
@@ -304,7 +304,7 @@ def warm_start(state: TrainState, source: str, tx) -> tuple[TrainState, str]:
       ValueError: the checkpoint's variables do not match the configured model (the first
         differing name or shape is named).
     """
-    from nerfrpn_jax.detect.inference import load_model
+    from nerfrpn_jax.train.trained_model import load_model
 
     loaded = load_model(None if source == "shipped" else source)
     params = loaded.variables["params"]
@@ -370,7 +370,7 @@ class _Run:
         return state
 
     def _write_config(self, resume: bool) -> None:
-        path = self.workdir / "config.json"
+        path = self.workdir / CONFIG_FILE
         if resume and path.is_file():
             old = json.loads(path.read_text())
             new = json.loads(config_utils.config_to_json(self.config))
@@ -459,7 +459,7 @@ class _Run:
         due = (every > 0 and done % every == 0) or (done == s.num_steps and ec.at_end)
         if s.eval_info is None or not due:
             return False
-        metrics = evaluate(self.p_predict, self.p_state, s.eval_info, s.source,
+        metrics = evaluate_train_state(self.p_predict, self.p_state, s.eval_info, s.source,
                            local_devices=self.local_devices, per_device=ec.batch_per_device, eval_config=ec)
         self.evaluations.append((done, metrics))
         headline = _headline(metrics)

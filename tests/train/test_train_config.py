@@ -141,3 +141,50 @@ def test_write_config_and_differences(tmp_path):
     new = json.loads(write_config(c, tmp_path / "config.json").read_text())
     assert config_differences(old, new) == ["optim.lr: 0.0003 -> 0.001"]
     assert not list(tmp_path.glob(".*.tmp"))
+
+
+def _resolved_specs() -> dict:
+    return json.loads((Path(__file__).with_name("resolved_configs.json")).read_text())
+
+
+@pytest.mark.parametrize("spec", sorted(_resolved_specs()))
+def test_config_files_resolve_to_the_recorded_values(spec):
+    """Every config file (and dataset preset) resolves to the values recorded in
+    resolved_configs.json (written from the configs before they stated their own values);
+    a deliberate change to a config updates that file in the same commit."""
+    from nerfrpn_jax.train.config_utils import config_to_json
+    from nerfrpn_jax.train.presets import check_config
+
+    config = load_config(str(REPO / "configs" / spec))
+    check_config(config)
+    got = json.loads(config_to_json(config))
+    assert config_differences(_resolved_specs()[spec], got) == []
+
+
+def test_check_config_names_what_is_missing_or_unknown():
+    from nerfrpn_jax.train.presets import check_config
+
+    c = load_config(str(REPO / "configs" / "fcos_vgg19.py"))
+    del c.optim["lr"]
+    del c.eval["top_ks"]
+    with pytest.raises(ValueError, match=r"lacks optim\.lr, eval\.top_ks"):
+        check_config(c)
+    c = load_config(str(REPO / "configs" / "fcos_vgg19.py"))
+    c.model.backbone = "vgg16"
+    with pytest.raises(ValueError, match="unknown backbone 'vgg16'"):
+        check_config(c)
+
+
+def test_config_files_import_their_own_siblings(tmp_path):
+    """Two config folders with a sibling module of the same name each get their own, and a
+    missing sibling is a ConfigError naming it."""
+    for value in (1, 2):
+        folder = tmp_path / f"c{value}"
+        folder.mkdir()
+        (folder / "shared_base.py").write_text(f"VALUE = {value}\n")
+        (folder / "cfg.py").write_text("import ml_collections\nimport shared_base\n\n\ndef get_config():\n"
+                                       "    return ml_collections.ConfigDict(dict(value=shared_base.VALUE))\n")
+    assert [load_config(str(tmp_path / f"c{v}" / "cfg.py")).value for v in (1, 2, 1)] == [1, 2, 1]
+    (tmp_path / "c1" / "shared_base.py").unlink()
+    with pytest.raises(ConfigError, match="No module named 'shared_base'"):
+        load_config(str(tmp_path / "c1" / "cfg.py"))
