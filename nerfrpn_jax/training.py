@@ -16,6 +16,8 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
+from nerfrpn_jax.errors import DivergedError
+
 
 def all_finite(tree) -> jax.Array:
     """() bool: every element of every leaf of ``tree`` is finite (True for no leaves)."""
@@ -28,7 +30,7 @@ def keep_where_finite(finite, new, old):
     return jax.tree.map(lambda n, o: jnp.where(finite, n, o), new, old)
 
 
-class NonFiniteLossError(RuntimeError):
+class NonFiniteLossError(DivergedError):
     """Too many consecutive non-finite training steps; the run was stopped (the message says
     where the last good checkpoint is and what to change)."""
 

@@ -34,6 +34,8 @@ import numpy as np
 import orbax.checkpoint as ocp
 from flax import serialization
 
+from nerfrpn_jax.errors import InputError
+
 CONFIG_FILE = "config.json"
 CHECKPOINTS_DIR = "checkpoints"
 LATEST_DIR, BEST_DIR = "latest", "best"
@@ -41,7 +43,7 @@ CHECKPOINT_KINDS = (BEST_DIR, LATEST_DIR)  # the order `find_checkpoint` looks i
 STATE_ITEM, META_ITEM = "state", "meta"
 
 
-class CheckpointError(ValueError):
+class CheckpointError(InputError):
     """A checkpoint is missing or unusable (the message says what and where)."""
 
 
@@ -126,8 +128,11 @@ class RunCheckpoints:
         return self._restore(self.latest, step, target_state)
 
     def close(self) -> None:
-        self.latest.close()
-        self.best.close()
+        """Closes both managers (idempotent)."""
+        if not getattr(self, "_closed", False):
+            self.latest.close()
+            self.best.close()
+            self._closed = True
 
 
 def _step_dirs(directory: Path) -> list[Path]:

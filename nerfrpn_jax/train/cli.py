@@ -5,8 +5,8 @@
 Config overrides use the ml_collections form (``--config.optim.lr=1e-4`` or
 ``--config.optim.lr 1e-4``) and may appear anywhere after ``train``. Multi-process runs add
 ``--coordinator-address HOST:PORT --num-processes N --process-id I`` (or the environment
-variables of `nerfrpn_jax.train.distributed`). Exit status: 0 done, 1 bad data or workdir,
-2 bad config or flags, 3 stopped by the non-finite-loss guard.
+variables of `nerfrpn_jax.train.distributed`). Exit status (`nerfrpn_jax.cli`): 0 done, 2 bad
+config, flags, data or workdir (one line), 3 stopped by the non-finite-loss guard.
 
 jax and the model code are imported inside `run_train`, so ``nerfrpn --help`` stays fast.
 """
@@ -17,13 +17,15 @@ import argparse
 import logging
 import sys
 
+from nerfrpn_jax.errors import ConfigError
+
 
 class _OverrideParser(argparse.ArgumentParser):
     """An ArgumentParser that takes ``--config.KEY=VALUE`` items out before parsing and
     stores them as ``config_overrides`` [(key, raw value), ...] on the namespace."""
 
     def parse_known_args(self, args=None, namespace=None):
-        from nerfrpn_jax.train.config_utils import ConfigError, split_overrides
+        from nerfrpn_jax.train.config_utils import split_overrides
 
         args = sys.argv[1:] if args is None else list(args)
         try:
@@ -77,7 +79,7 @@ def register(subparsers) -> None:
 def resolve_config(spec: str, overrides):
     """load_config + apply_overrides + the schema check (`presets.check_config`), locked
     against new keys."""
-    from nerfrpn_jax.train.config_utils import ConfigError, apply_overrides, load_config
+    from nerfrpn_jax.train.config_utils import apply_overrides, load_config
     from nerfrpn_jax.train.presets import check_config
 
     config = load_config(spec)
@@ -91,21 +93,17 @@ def resolve_config(spec: str, overrides):
 
 
 def run_train(args: argparse.Namespace) -> int:
-    from nerfrpn_jax.train.config_utils import ConfigError
-
-    try:
-        config = resolve_config(args.config, args.config_overrides)
-    except ConfigError as e:
-        print(f"nerfrpn train: {e}", file=sys.stderr)
-        return 2
+    config = resolve_config(args.config, args.config_overrides)
     if args.print_config:
         from nerfrpn_jax.train.config_utils import config_to_json
 
         print(config_to_json(config))
         return 0
     if not args.workdir:
-        print("nerfrpn train: --workdir is required", file=sys.stderr)
-        return 2
+        raise ConfigError("--workdir is required (unless --print-config)")
+    from nerfrpn_jax import files
+
+    files.check_output_dir(args.workdir, "--workdir", overwrite=True)
 
     from nerfrpn_jax.train import distributed
 
@@ -116,25 +114,13 @@ def run_train(args: argparse.Namespace) -> int:
             cluster_detection=args.cluster_detection,
         )
     except ValueError as e:
-        print(f"nerfrpn train: {e}", file=sys.stderr)
-        return 2
+        raise ConfigError(str(e)) from None
     distributed.initialize(settings)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s", stream=sys.stderr)
     logging.getLogger("absl").setLevel(logging.WARNING)
 
-    from nerfrpn_jax.data.layout import DatasetError
-    from nerfrpn_jax.train.loop import NonFiniteLossError, TrainSetupError, train
+    from nerfrpn_jax.train.loop import train
 
-    try:
-        result = train(config, args.workdir, resume=args.resume, progress=not args.no_progress)
-    except NonFiniteLossError as e:
-        print(f"nerfrpn train: {e}", file=sys.stderr)
-        return 3
-    except (DatasetError, FileNotFoundError) as e:
-        print(f"nerfrpn train: {e}", file=sys.stderr)
-        return 1
-    except (TrainSetupError, ConfigError) as e:
-        print(f"nerfrpn train: {e}", file=sys.stderr)
-        return 2
+    result = train(config, args.workdir, resume=args.resume, progress=not args.no_progress)
     print(f"trained to step {result.step}; checkpoints in {result.workdir / 'checkpoints'}")
     return 0

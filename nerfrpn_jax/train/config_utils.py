@@ -31,15 +31,14 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 import ml_collections
+from ml_collections.config_flags import config_path
 
 from nerfrpn_jax import files
-from ml_collections.config_flags import config_path
+from nerfrpn_jax.errors import ConfigError  # noqa: F401  (raised here; importers take it from here too)
 
 OVERRIDE_PREFIX = "--config."
 
 
-class ConfigError(ValueError):
-    """A config file cannot be loaded or an override does not fit the config."""
 
 
 def load_config(spec: str) -> ml_collections.ConfigDict:
@@ -64,10 +63,12 @@ def load_config(spec: str) -> ml_collections.ConfigDict:
         except ModuleNotFoundError as e:
             raise ConfigError(f"config file {path}: {e} (a config's sibling modules, such as "
                               "paper_defaults.py, must sit in its folder)") from None
+        except SyntaxError as e:
+            raise ConfigError(f"config file {path}: syntax error at line {e.lineno}: {e.msg}") from None
         get_config = getattr(module, "get_config", None)
         if get_config is None:
             raise ConfigError(f"config file {path} defines no get_config()")
-        config = get_config(arg) if arg is not None else get_config()
+        config = _call_get_config(get_config, arg, path)
     finally:
         sys.modules.pop(module_name, None)
         sys.path.remove(folder)
@@ -75,6 +76,22 @@ def load_config(spec: str) -> ml_collections.ConfigDict:
     if not isinstance(config, ml_collections.ConfigDict):
         raise ConfigError(f"{path}: get_config() returned {type(config).__name__}, expected a ConfigDict")
     return config
+
+
+def _call_get_config(get_config, arg: str | None, path: Path):
+    """``get_config(arg)`` with a bad or unexpected preset turned into a ConfigError."""
+    import inspect
+
+    takes_arg = bool(inspect.signature(get_config).parameters)
+    if arg is not None and not takes_arg:
+        raise ConfigError(f"config file {path} takes no preset, found ':{arg}' (drop it)")
+    try:
+        return get_config(arg) if arg is not None else get_config()
+    except ConfigError:
+        raise
+    except (ValueError, KeyError) as e:
+        message = e.args[0] if e.args else str(e)
+        raise ConfigError(f"config file {path}: get_config({arg!r}): {message}") from None
 
 
 def _forget_modules_in(folder: str) -> None:

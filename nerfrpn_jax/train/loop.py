@@ -39,6 +39,8 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from nerfrpn_jax import files
+from nerfrpn_jax.errors import InputError
 from nerfrpn_jax.train import config_utils, input_pipeline, optim
 from nerfrpn_jax.train import step as step_lib
 from nerfrpn_jax.train.checkpoint import CONFIG_FILE, RunCheckpoints
@@ -54,7 +56,7 @@ from nerfrpn_jax.training import NonFiniteGuard, NonFiniteLossError, progress_ba
 log = logging.getLogger("nerfrpn_jax.train")
 
 
-class TrainSetupError(ValueError):
+class TrainSetupError(InputError):
     """The config, dataset or workdir does not allow a run to start (the message says why)."""
 
 
@@ -278,6 +280,7 @@ def train(
     if pmap_devices is not None and jax.process_count() > 1:
         raise TrainSetupError("an explicit device list is only supported in a single-process run")
     workdir = Path(workdir)
+    existed, fresh = workdir.exists(), not workdir.exists() or files.is_empty_dir(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     checkpoints = RunCheckpoints(workdir, keep=config.train.keep_checkpoints,
                                  best_metric=config.eval.best_metric)
@@ -290,6 +293,14 @@ def train(
         setup = _prepare(config, source=source, model=model,
                          local_devices=len(pmap_devices or jax.local_devices()))
         return _Run(config, workdir, setup, checkpoints, pmap_devices, resume).loop(progress)
+    except BaseException:
+        # A start that failed before its first checkpoint leaves the workdir as it found it.
+        if fresh and checkpoints.latest_step() is None and jax.process_index() == 0:
+            checkpoints.close()
+            files.clear_dir(workdir)
+            if not existed:
+                workdir.rmdir()
+        raise
     finally:
         checkpoints.close()
 
@@ -301,8 +312,9 @@ def warm_start(state: TrainState, source: str, tx) -> tuple[TrainState, str]:
     the checkpoint for the log.
 
     Raises:
-      ValueError: the checkpoint's variables do not match the configured model (the first
+      TrainSetupError: the checkpoint's variables do not match the configured model (the first
         differing name or shape is named).
+      CheckpointError: ``source`` is not a readable checkpoint.
     """
     from nerfrpn_jax.train.trained_model import load_model
 
@@ -317,12 +329,13 @@ def warm_start(state: TrainState, source: str, tx) -> tuple[TrainState, str]:
             key = jax.tree_util.keystr(path)
             if got_shapes.get(key) != np.shape(leaf):
                 found = "missing" if key not in got_shapes else f"shape {got_shapes[key]}"
-                raise ValueError(
+                raise TrainSetupError(
                     f"train.init_from={source}: {name}{key} is {found} in {loaded.path}, the "
                     f"configured model has shape {np.shape(leaf)}"
                 )
         if len(got) != len(want):
-            raise ValueError(f"train.init_from={source}: {len(got)} {name} arrays, the model has {len(want)}")
+            raise TrainSetupError(f"train.init_from={source}: {len(got)} {name} arrays, the model has "
+                                  f"{len(want)}")
     params = jax.tree.map(np.asarray, params)
     state = state.replace(params=params, model_state=jax.tree.map(np.asarray, model_state),
                           opt_state=tx.init(params))
@@ -357,7 +370,14 @@ class _Run:
             # the restore target only needs shapes and dtypes: no initialisation is run
             abstract = jax.eval_shape(lambda: create_train_state(s.model, s.tx, s.example, seed))
             target = jax.tree.map(lambda x: np.zeros(x.shape, x.dtype), abstract)
-            state, meta = self.checkpoints.restore_latest(target)
+            try:
+                state, meta = self.checkpoints.restore_latest(target)
+            except (ValueError, KeyError, TypeError) as e:
+                changed = "; ".join(self._config_changes()[:6]) or "no recorded setting differs"
+                raise TrainSetupError(
+                    f"--resume: the checkpoint in {self.workdir} does not fit this config's model "
+                    f"(changed: {changed}); resume with the run's own config or use a new --workdir"
+                ) from e
             self.best_value, self.best_step = meta.get("best_value"), meta.get("best_step")
             return state
         if resume:
@@ -369,12 +389,18 @@ class _Run:
             self.start_note = f", {note}"
         return state
 
+    def _config_changes(self) -> list[str]:
+        """``key: old -> new`` between the workdir's config.json and this config ([] if none)."""
+        path = self.workdir / CONFIG_FILE
+        if not path.is_file():
+            return []
+        old = files.read_json(path, "config", error=TrainSetupError)
+        return config_utils.config_differences(old, json.loads(config_utils.config_to_json(self.config)))
+
     def _write_config(self, resume: bool) -> None:
         path = self.workdir / CONFIG_FILE
-        if resume and path.is_file():
-            old = json.loads(path.read_text())
-            new = json.loads(config_utils.config_to_json(self.config))
-            for line in config_utils.config_differences(old, new):
+        if resume:
+            for line in self._config_changes():
                 log.warning("config changed on resume: %s", line)
         if self.is_main:
             config_utils.write_config(self.config, path)

@@ -17,6 +17,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
+from nerfrpn_jax.errors import MissingInputError
 from nerfrpn_jax.train.checkpoint import (
     CONFIG_FILE,
     CheckpointError,
@@ -31,7 +32,7 @@ SHIPPED_DIR = Path(__file__).resolve().parent.parent / "assets" / "shipped"
 _SHAPE_GRID = 32
 
 
-class ShippedModelMissing(CheckpointError, FileNotFoundError):
+class ShippedModelMissing(CheckpointError, MissingInputError):
     """No shipped model is installed under `SHIPPED_DIR`."""
 
 

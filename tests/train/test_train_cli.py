@@ -41,12 +41,12 @@ def test_two_detector_steps_change_the_parameters_finitely(synth_root, tmp_path,
 
 
 @pytest.mark.parametrize("extra, code, message", [
-    ([], 1, "features file not found"),  # a split file without the scenes
+    ([], 2, "features file not found"),  # a split file without the scenes
     (["--config.train.batch_size=3"], 2, "fewer than the global batch size"),
 ])
 def test_cli_reports_setup_errors(tmp_path, extra, code, message, synth_root):
     root = synth_root
-    if code == 1:
+    if not extra:
         from nerfrpn_jax.data.layout import save_split
 
         root = tmp_path / "empty"
@@ -54,4 +54,6 @@ def test_cli_reports_setup_errors(tmp_path, extra, code, message, synth_root):
     cmd = _command(tmp_path / "run", root, *tiny_overrides(root), *extra)
     result = subprocess.run(cmd, env=subprocess_env(), cwd=REPO, capture_output=True, text=True, timeout=300)
     assert result.returncode == code, result.stderr[-2000:]
-    assert message in result.stderr
+    assert message in result.stderr and "Traceback" not in result.stderr
+    # A failed start leaves no empty checkpoint folders behind.
+    assert not (tmp_path / "run").exists()

@@ -9,7 +9,7 @@ import optax
 import pytest
 
 from nerfrpn_jax.testing import random_model
-from nerfrpn_jax.train.loop import warm_start
+from nerfrpn_jax.train.loop import TrainSetupError, warm_start
 from nerfrpn_jax.train.trained_model import load_model
 from nerfrpn_jax.train.state import TrainState
 
@@ -44,5 +44,5 @@ def test_warm_start_names_the_first_mismatching_variable():
     other = shipped.config.copy_and_resolve_references()
     other.model.fpn_channels = 16
     tx = optax.adam(1e-3)
-    with pytest.raises(ValueError, match=r"init_from=shipped: params.*shape"):
+    with pytest.raises(TrainSetupError, match=r"init_from=shipped: params.*shape"):
         warm_start(_random_state(other, tx), "shipped", tx)
