@@ -145,7 +145,8 @@ class Viewer:
         server.initial_camera.look_at = camera.look_at
         server.initial_camera.up = camera.up
         server.initial_camera.fov = camera.fov_y
-        server.gui.configure_theme(control_layout="collapsible", show_share_button=False)
+        server.gui.configure_theme(show_share_button=False)
+        server.gui.main_panel.dock_right()  # the panel beside the 3D view, not over it
         self._build(alpha_threshold, top_k, point_size)
 
     # ------------------------------------------------------------------ build

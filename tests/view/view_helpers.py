@@ -77,9 +77,11 @@ def project(points, camera, rect) -> np.ndarray:
 def hull_mask(pixels, shape, dilate: int = 0) -> np.ndarray:
     """(H, W) bool: inside the convex hull of ``pixels`` (N, 2), grown by ``dilate`` pixels."""
     from PIL import Image, ImageDraw
+    from scipy.ndimage import binary_dilation
     from scipy.spatial import ConvexHull
 
     hull = pixels[ConvexHull(pixels).vertices]
     image = Image.new("L", (shape[1], shape[0]), 0)
-    ImageDraw.Draw(image).polygon([tuple(p) for p in hull], fill=1, outline=1, width=1 + 2 * dilate)
-    return np.asarray(image, bool)
+    ImageDraw.Draw(image).polygon([tuple(p) for p in hull], fill=1, outline=1)
+    mask = np.asarray(image, bool)
+    return binary_dilation(mask, iterations=dilate) if dilate else mask
