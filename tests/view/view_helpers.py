@@ -46,7 +46,7 @@ def make_scene(root: Path) -> dict:
     run.mkdir()
     c2w = np.eye(4)
     c2w[:3, 3] = (0.0, -2.5, 0.6)  # looking along +y (OpenGL: -z is forward)
-    c2w[:3, :3] = np.array([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]])
+    c2w[:3, :3] = np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])  # columns: x right, y up, z back
     cams = {"fx": [40.0], "fy": [40.0], "cx": [32.0], "cy": [24.0], "width": 64, "height": 48}
     (run / "cameras.json").write_text(json.dumps({
         "train": {"c2w": [c2w.tolist()], "names": ["a.png"], **cams},
