@@ -195,7 +195,7 @@ def _visible_mask(tools: _DevTools, width: int, height: int, stride: int) -> np.
 
 
 def capture(url: str, *, width: int = 960, height: int = 640, wait_text: str | None = None,
-            timeout_s: float = 90.0, settle_frames: int = 3, close_notifications: bool = True,
+            timeout_s: float = 180.0, settle_frames: int = 3, close_notifications: bool = True,
             mask_stride: int = 8, browser: str | None = None) -> Capture:
     """Loads ``url`` headless and returns its `Capture` (module doc).
 

@@ -150,7 +150,10 @@ def load_content(
     scene = (layout.load_scene(where[0], where[1], density=density) if in_dataset
              else layout.load_features(path, density=density))
     frame = scene.frame
-    frame.voxel_to_world_boxes(np.zeros((1, BOX_DIM)))  # raises for unequal x and y voxel sizes
+    try:
+        frame.voxel_to_world_boxes(np.zeros((1, BOX_DIM)))  # raises for unequal x and y voxel sizes
+    except ValueError as e:
+        raise ValueError(f"{path}: the viewer draws boxes in metres, which this grid cannot give: {e}") from e
 
     points, colours, alpha = occupied_points(scene.rgb, scene.alpha, frame, min_alpha, max_points, seed)
     content = ViewContent(scene.name, frame, points, colours, alpha, density_mode=scene.density_mode)
