@@ -16,14 +16,15 @@ NAMES = ("01_quickstart", "02_your_nerf", "03_training")
 
 # Files each notebook promises under its WORK folder.
 PROMISED = {
-    "01_quickstart": ["room/features/synth_00000.npz", "room/obb/synth_00000.npy", "room/preview/synth_00000.png",
-                      "nerf_run/config.json", "nerf_run/cameras.json", "nerf_run/metrics.json",
-                      "nerf_grid/features/synth_00000.npz", "nerf_grid/obb/synth_00000.npy",
-                      "detect/proposals.json", "detect/proposals.npz", "detect/topdown.png", "detect/heatmap.png",
-                      "scene.html"],
+    "01_quickstart": ["room/features/synth_00000.npz", "room/obb/synth_00000.npy",
+                      "room/preview/synth_00000.png", "nerf_run/config.json", "nerf_run/cameras.json",
+                      "nerf_run/metrics.json", "nerf_grid/features/synth_00000.npz",
+                      "nerf_grid/obb/synth_00000.npy", "detect/proposals.json", "detect/proposals.npz",
+                      "detect/topdown.png", "detect/heatmap.png", "scene.html"],
     "02_your_nerf": ["nerf_run/config.json", "detect_run/proposals.json", "detect_run/topdown.png",
                      "detect_run/sampled_features.npz", "snapshot.ingp", "detect_ngp/proposals.json",
-                     "front3d_like/features/room.npz", "detect_grid/proposals.json", "detect_grid/topdown.png"],
+                     "front3d_like/features/room.npz", "detect_grid/proposals.json",
+                     "detect_grid/topdown.png"],
     "03_training": ["rooms/synth_split.npz", "run/config.json", "run/train.log", "run/eval.json",
                     "detect/proposals.json", "detect/topdown.png"],
 }
@@ -84,7 +85,8 @@ def test_runs_at_quick_size(name, tmp_path, quick_env):
                                parameters={"QUICK": True, "WORK": str(work)}, kernel_name="python3",
                                progress_bar=False, execution_timeout=600)
     executed = nbformat.read(out, as_version=4)
-    errors = [o for c in executed.cells if c.cell_type == "code" for o in c.outputs if o.output_type == "error"]
+    errors = [o for c in executed.cells if c.cell_type == "code"
+              for o in c.outputs if o.output_type == "error"]
     assert not errors, errors
     missing = [f for f in PROMISED[name] if not (work / f).is_file()]
     assert not missing, f"{name}: promised files not written: {missing}"

@@ -6,8 +6,8 @@ network services of its own (`CHROMIUM_FLAGS`), WebGL through SwiftShader, opens
 viewport of ``width`` x ``height`` CSS pixels (device pixel ratio 1), waits until a
 non-empty ``<canvas>`` exists and the page text contains ``wait_text``, lets ``settle_frames``
 animation frames pass and the picture stop changing, then returns a `Capture`: the PNG,
-the pixels, the canvas rectangle, where the canvas is not covered, and every console message, exception and log entry of the
-page. The DevTools client is the `websockets` package (a dependency of viser).
+the pixels, the canvas rectangle, where the canvas is not covered, and every console message,
+exception and log entry of the page. The DevTools client is the `websockets` package (a dependency of viser).
 """
 
 from __future__ import annotations
@@ -233,10 +233,12 @@ def capture(url: str, *, width: int = 960, height: int = 640, wait_text: str | N
                 raise BrowserError(f"{url}: no canvas{' with ' + repr(wait_text) if wait_text else ''} after "
                                    f"{timeout_s:.0f} s (console: {tail or 'empty'})")
             time.sleep(0.25)
-        frames = ("new Promise(r => { let n = %d; const f = () => (--n > 0 ? requestAnimationFrame(f) : r(true)); "
-                  "requestAnimationFrame(f); })" % settle_frames)
+        frames = (f"new Promise(r => {{ let n = {settle_frames}; "
+                  "const f = () => (--n > 0 ? requestAnimationFrame(f) : r(true)); "
+                  "requestAnimationFrame(f); })")
         if close_notifications:
-            tools.evaluate("document.querySelectorAll('.mantine-Notification-closeButton').forEach(b => b.click())")
+            tools.evaluate("document.querySelectorAll('.mantine-Notification-closeButton')"
+                           ".forEach(b => b.click())")
         tools.evaluate(frames, await_promise=True)
         png = tools.screenshot()
         while time.monotonic() < end:  # until two screenshots in a row agree

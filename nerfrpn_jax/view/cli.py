@@ -30,20 +30,25 @@ def register(subparsers) -> None:
                    help="density convention of --features: alpha, ngp_exp (3D-FRONT), relu (ScanNet), sigma; "
                         "default as recorded")
     p.add_argument("--gt", action="store_true",
-                   help="show the ground truth: ROOT/obb/NAME.npy (+ labels/NAME.json) next to ROOT/features/NAME.npz")
+                   help="show the ground truth: ROOT/obb/NAME.npy (+ labels/NAME.json) next to "
+                        "ROOT/features/NAME.npz")
     src = p.add_mutually_exclusive_group()
     src.add_argument("--proposals", metavar="proposals.json", default=None,
                      help="proposals written by `nerfrpn detect` on this grid")
     src.add_argument("--checkpoint", metavar="CKPT", default=None,
-                     help="detect now with this training workdir or step folder ('shipped': the shipped model)")
+                     help="detect now with this training workdir or step folder "
+                          "('shipped': the shipped model)")
     p.add_argument("--nerf-run", metavar="RUN_DIR", default=None,
                    help="a `nerfrpn nerf fit` run folder: show its training and held-out camera frusta")
-    p.add_argument("--host", default="127.0.0.1", help="address to serve on (default 127.0.0.1; 0.0.0.0: all)")
+    p.add_argument("--host", default="127.0.0.1",
+                   help="address to serve on (default 127.0.0.1; 0.0.0.0: all)")
     p.add_argument("--port", type=int, default=8080, help="port (default 8080; the next free one when busy)")
-    p.add_argument("--alpha-threshold", type=float, default=0.5, help="initial alpha slider value (default 0.5)")
+    p.add_argument("--alpha-threshold", type=float, default=0.5,
+                   help="initial alpha slider value (default 0.5)")
     p.add_argument("--top-k", type=int, default=20, help="proposals shown at first (default 20)")
     p.add_argument("--max-proposals", type=int, default=200, help="best proposals loaded (default 200)")
-    p.add_argument("--max-points", type=int, default=300_000, help="at most this many voxels (default 300000)")
+    p.add_argument("--max-points", type=int, default=300_000,
+                   help="at most this many voxels (default 300000)")
     p.add_argument("--export", metavar="scene.html", default=None,
                    help="write viser's standalone HTML page of the scene (3D only, no sliders) and exit")
     p.add_argument("--screenshot", metavar="view.png", default=None,

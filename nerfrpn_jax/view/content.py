@@ -146,7 +146,8 @@ def load_content(
     in_dataset = where is not None and layout.obb_path(*where).is_file()
     if gt and not in_dataset:
         expected = layout.obb_path(*where) if where else "ROOT/obb/NAME.npy for a file ROOT/features/NAME.npz"
-        raise ValueError(f"{path}: --gt: no ground truth for this file: expected {expected} (released layout)")
+        raise ValueError(f"{path}: --gt: no ground truth for this file: expected {expected} "
+                         "(released layout)")
     scene = (layout.load_scene(where[0], where[1], density=density) if in_dataset
              else layout.load_features(path, density=density))
     frame = scene.frame
@@ -232,7 +233,8 @@ def read_proposals(path, frame: GridFrame, features: str = "the features file",
             box = np.asarray(entry["voxel"], np.float64)
             score = float(entry["score"])
         except (KeyError, TypeError, ValueError) as e:
-            raise ValueError(f"{path}: proposals[{i}]: expected keys voxel (7 numbers) and score ({e})") from e
+            raise ValueError(f"{path}: proposals[{i}]: expected keys voxel (7 numbers) and score "
+                             f"({e})") from e
         if box.shape != (BOX_DIM,) or not np.isfinite(box).all() or not np.isfinite(score):
             raise ValueError(f"{path}: proposals[{i}]: voxel must be 7 finite numbers and score finite, "
                              f"found {entry['voxel']!r}, {entry['score']!r}")

@@ -219,9 +219,9 @@ class Viewer:
             handles.append(h)
             if boxes.categories is not None:
                 top = world[i, :3] + np.array([0.0, 0.0, 0.5 * world[i, 5]])
-                labels.append(self.server.scene.add_label(f"/{kind}_labels/{i:03d}", boxes.categories[i] or "",
-                                                          position=tuple(float(v) for v in top),
-                                                          anchor="bottom-center"))
+                labels.append(self.server.scene.add_label(
+                    f"/{kind}_labels/{i:03d}", boxes.categories[i] or "", position=tuple(float(v) for v in top),
+                    anchor="bottom-center"))
         return handles, labels
 
     def _select(self, title: str, index: int, boxes: BoxSet, other: BoxSet | None, other_name: str) -> None:
@@ -373,8 +373,8 @@ def show(features, *, density: str | None = None, gt: bool = False, proposals=No
                            max_proposals=max_proposals)
     server = viser.ViserServer(host=host, port=port, label=f"nerfrpn view: {content.name}", verbose=verbose)
     try:
-        return Viewer(server, content, camera or default_camera(content.frame), alpha_threshold=alpha_threshold,
-                      top_k=top_k)
+        return Viewer(server, content, camera or default_camera(content.frame),
+                      alpha_threshold=alpha_threshold, top_k=top_k)
     except BaseException:
         server.stop()
         raise

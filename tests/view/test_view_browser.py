@@ -10,10 +10,10 @@ import os
 
 import numpy as np
 import pytest
+import view_helpers as vh
 
 from nerfrpn_jax.boxes import box_corners
 from nerfrpn_jax.view import browser, scene
-import view_helpers as vh
 
 WIDTH, HEIGHT = 800, 520
 GIZMO_PX = 80  # viser's axes gizmo, bottom left of the canvas
@@ -100,7 +100,7 @@ def test_box_colours_are_where_the_boxes_project(shot):
 
     cyan, red, yellow = _cyan(img) & visible, _red(img) & visible, _yellow(img) & visible
     for i, m in enumerate(gt_masks):
-        assert (cyan & m).sum() >= 30, f"ground-truth box {i}: {(cyan & m).sum()} cyan pixels in its projection"
+        assert (cyan & m).sum() >= 30, f"ground-truth box {i}: {(cyan & m).sum()} cyan pixels there"
     assert (red & prop_masks[0]).sum() >= 30, "no red (best proposal) pixels in its projection"
     assert (yellow & prop_masks[1]).sum() >= 30, "no yellow (worst proposal) pixels in its projection"
     gt_union, prop_union = np.any(gt_masks, axis=0), np.any(prop_masks, axis=0)

@@ -5,10 +5,10 @@ import json
 
 import numpy as np
 import pytest
+import view_helpers as vh
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import view_helpers as vh
 from nerfrpn_jax.boxes import box_corners
 from nerfrpn_jax.view import content, scene
 

@@ -3,8 +3,8 @@ static HTML export, the command's outputs and its one-line errors."""
 
 import numpy as np
 import pytest
-
 import view_helpers as vh
+
 from nerfrpn_jax.cli import main
 from nerfrpn_jax.view import scene
 
