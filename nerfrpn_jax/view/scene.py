@@ -335,8 +335,12 @@ class Viewer:
         """Writes viser's standalone HTML page of the current scene (no GUI) to ``path``."""
         return files.write_text(path, self.server.get_scene_serializer().as_html())
 
-    def notebook(self, height: int = 520):
-        """Shows the live viewer in a notebook cell (Colab: through the kernel's port proxy)."""
+    def notebook(self, height: int = 520, static: bool = False):
+        """Shows the viewer in a notebook cell: live (Colab: through the kernel's port proxy), or
+        with ``static`` the current scene embedded in the cell (no server needed, no sliders)."""
+        if static:
+            self.server.get_scene_serializer().show(height=height)
+            return
         try:
             from google.colab import output  # type: ignore[import-not-found]
         except ImportError:
