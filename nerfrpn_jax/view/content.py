@@ -27,8 +27,6 @@ import numpy as np
 
 from nerfrpn_jax.boxes import BOX_DIM, GridFrame
 
-# The cameras.json of a run folder written by `nerfrpn nerf fit`.
-RUN_CAMERAS_FILE = "cameras.json"
 # OpenGL camera axes (x right, y up, -z forward) -> OpenCV (x right, y down, +z forward).
 GL_TO_CV = np.diag([1.0, -1.0, -1.0])
 
@@ -252,7 +250,8 @@ def read_proposals(path, frame: GridFrame, features: str = "the features file",
 def detect_proposals(grid_input, checkpoint, max_proposals: int = 200) -> BoxSet:
     """Runs the learned detector (`nerfrpn_jax.detect.inference`) on a `GridInput`;
     ``checkpoint`` ``"shipped"`` means the shipped model."""
-    from nerfrpn_jax.detect.inference import ModelMethod, load_model
+    from nerfrpn_jax.detect.inference import ModelMethod
+    from nerfrpn_jax.train.trained_model import load_model
 
     model = load_model(None if str(checkpoint) == "shipped" else checkpoint)
     found = ModelMethod(model).detect(grid_input).top(max_proposals)
@@ -262,11 +261,12 @@ def detect_proposals(grid_input, checkpoint, max_proposals: int = 200) -> BoxSet
 def read_run_cameras(run_dir) -> CameraSet:
     """The training then held-out cameras of a ``nerfrpn nerf fit`` run folder."""
     from nerfrpn_jax.nerf.rays import Cameras
+    from nerfrpn_jax.nerf.run_folder import CAMERAS_FILE
 
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise FileNotFoundError(f"{run_dir}: NeRF run folder not found")
-    path = run_dir / RUN_CAMERAS_FILE
+    path = run_dir / CAMERAS_FILE
     if not path.is_file():
         raise FileNotFoundError(f"{path}: not found ({run_dir} is not a `nerfrpn nerf fit` run folder)")
     try:
