@@ -6,13 +6,21 @@
                  --out OUT_DIR [--method model|threshold] [--checkpoint CKPT]
 
 Without --checkpoint the model method uses the shipped model (nerfrpn_jax/assets/shipped/),
-and says so clearly when none is installed. Heavy imports happen inside the run functions.
+and says so clearly when none is installed. Outputs are checked before any work: `detect`
+writes OUT_DIR whole (staged beside it) and refuses a non-empty OUT_DIR unless --overwrite,
+which replaces it; `eval` checks that --json can be written. Heavy imports happen inside the
+run functions.
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+from contextlib import contextmanager
+
+from nerfrpn_jax import argtypes
+from nerfrpn_jax.data.density import DENSITY_MODES
+from nerfrpn_jax.errors import InputError
 
 METHODS = ("model", "threshold")
 
@@ -25,15 +33,16 @@ def _method_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--checkpoint", default=None, metavar="CKPT",
                    help="training workdir (config.json + checkpoints/) or one "
                         "checkpoints/{best,latest}/<step> folder; default: the shipped model")
-    g.add_argument("--input-scale", type=float, default=None, metavar="S",
+    g.add_argument("--input-scale", type=argtypes.float_range(0.05, 8.0), default=None, metavar="S",
                    help="resample the grid by S before the model (default: to the checkpoint's training "
                         "max-res when the longest side differs by > 5%%; 1 disables)")
     t = p.add_argument_group("threshold baseline")
-    t.add_argument("--alpha-threshold", type=float, default=None,
+    t.add_argument("--alpha-threshold", type=argtypes.unit_float, default=None,
                    help="occupied when alpha > this (default 0.3)")
-    t.add_argument("--opening-radius", type=int, default=None,
+    t.add_argument("--opening-radius", type=argtypes.count, default=None,
                    help="binary opening ball radius, voxels (default 0)")
-    t.add_argument("--min-voxels", type=int, default=None, help="drop smaller components (default 20)")
+    t.add_argument("--min-voxels", type=argtypes.count, default=None,
+                   help="drop smaller components (default 20)")
     t.add_argument("--keep-structure", action="store_true", help="do not remove floor, ceiling and walls")
 
 
@@ -47,16 +56,19 @@ def register(subparsers) -> None:
         description="Detect in every scene of a split of a dataset in the released layout and score the "
                     "proposals with the NeRF-RPN protocol: recall and AP at IoU 0.25 / 0.5, top 300 / 1000 / "
                     "2500, AR; prints the table and per-scene timing and writes the metrics as JSON.",
+        epilog="example:\n  nerfrpn eval --data-root data/synth --split-file synth_split.npz --split test "
+               "--json metrics.json",
     )
     ev.add_argument("--data-root", required=True, help="dataset directory (features/, obb/, ...)")
     ev.add_argument("--split-file", required=True, help="split .npz (train_scenes, val_scenes, test_scenes)")
     ev.add_argument("--split", default="test", choices=("train", "val", "test"),
                     help="which split (default test)")
-    ev.add_argument("--density", default=None,
+    ev.add_argument("--density", default=None, choices=DENSITY_MODES,
                     help="density convention: alpha, ngp_exp (3D-FRONT), relu (ScanNet), sigma; "
                          "default as recorded")
     ev.add_argument("--json", required=True, metavar="OUT.json", help="write the metrics here")
-    ev.add_argument("--max-scenes", type=int, default=None, help="only the first N scenes of the split")
+    ev.add_argument("--max-scenes", type=argtypes.positive_int, default=None,
+                    help="only the first N scenes of the split")
     _method_args(ev)
     _progress_args(ev)
     ev.set_defaults(func=run_eval)
@@ -68,20 +80,26 @@ def register(subparsers) -> None:
                     "OUT_DIR/proposals.json and proposals.npz (boxes in voxels and metres, with scores), "
                     "topdown.png, heatmap.png, proposals.ply and proposals.glb; ground truth, when the input "
                     "lies in a dataset, is drawn and scored.",
+        epilog="examples:\n  nerfrpn detect --features data/synth/features/synth_00000.npz --out det\n"
+               "  nerfrpn detect --nerf-run runs/nerf_room --out det --overwrite",
     )
     src = det.add_mutually_exclusive_group(required=True)
     src.add_argument("--features", metavar="FEATURES.npz", help="a grid in the released features layout")
     src.add_argument("--nerf-run", metavar="RUN_DIR", help="a run folder of `nerfrpn nerf fit`")
     src.add_argument("--ngp", metavar="SNAPSHOT", help="an instant-ngp snapshot (.msgpack or .ingp)")
-    det.add_argument("--out", required=True, metavar="OUT_DIR", help="output folder")
-    det.add_argument("--density", default=None,
+    det.add_argument("--out", required=True, metavar="OUT_DIR", help="output folder (new or empty)")
+    det.add_argument("--overwrite", action="store_true",
+                     help="replace a non-empty OUT_DIR entirely (nothing of the old content is kept)")
+    det.add_argument("--density", default=None, choices=DENSITY_MODES,
                      help="density convention of --features (default: as recorded)")
-    det.add_argument("--max-res", type=int, default=160,
+    det.add_argument("--max-res", type=argtypes.int_range(16, 1024), default=160,
                      help="sampling grid of --nerf-run / --ngp: voxels on the longest side (default 160)")
     det.add_argument("--bbox-from", default=None, metavar="FEATURES.npz",
                      help="sample --nerf-run / --ngp on this file's grid (and take its ground truth)")
-    det.add_argument("--top-k", type=int, default=20, help="proposals drawn in the pictures (default 20)")
-    det.add_argument("--export-top-k", type=int, default=50, help="proposals in the .ply / .glb (default 50)")
+    det.add_argument("--top-k", type=argtypes.count, default=20,
+                     help="proposals drawn in the pictures (default 20)")
+    det.add_argument("--export-top-k", type=argtypes.count, default=50,
+                     help="proposals in the .ply / .glb (default 50)")
     _method_args(det)
     _progress_args(det)
     det.set_defaults(func=run_detect)
@@ -103,23 +121,28 @@ def make_method(args):
     return ModelMethod(load_model(args.checkpoint), input_scale=args.input_scale)
 
 
-def _fail(command: str, error: Exception) -> int:
-    print(f"nerfrpn {command}: error: {error}", file=sys.stderr)
-    return 1
+@contextmanager
+def _library_errors():
+    """Library ValueErrors about the user's input (they name the file or value) -> InputError."""
+    try:
+        yield
+    except ValueError as e:
+        if isinstance(e, InputError):
+            raise
+        raise InputError(str(e)) from e
 
 
 def run_eval(args: argparse.Namespace) -> int:
-    from nerfrpn_jax.detect.split_eval import evaluate_method_on_split, format_per_scene
     from nerfrpn_jax import files
+    from nerfrpn_jax.detect.split_eval import evaluate_method_on_split, format_per_scene
     from nerfrpn_jax.evaluation import format_table
 
-    try:
+    files.check_output_file(args.json, "--json", suffixes=(".json",))
+    with _library_errors():
         method = make_method(args)
         metrics = evaluate_method_on_split(method, args.data_root, args.split_file, args.split,
                                            density=args.density, progress=not args.quiet,
                                            max_scenes=args.max_scenes)
-    except (ValueError, FileNotFoundError) as e:
-        return _fail("eval", e)
     described = metrics["method"]
     what = described.get("checkpoint") or ", ".join(f"{k}={v}" for k, v in described.items() if k != "method")
     print(f"method {args.method} ({what}); {args.data_root}, split {args.split} "
@@ -133,25 +156,27 @@ def run_eval(args: argparse.Namespace) -> int:
 
 
 def run_detect(args: argparse.Namespace) -> int:
+    from nerfrpn_jax import files
     from nerfrpn_jax.detect import sources
 
-    try:
+    if args.density and not args.features:
+        raise InputError("--density applies to --features only (a sampled NeRF grid is alpha)")
+    files.check_output_dir(args.out, overwrite=args.overwrite)
+    with _library_errors():
         method = make_method(args)
         if args.features:
             item = sources.grid_from_features(args.features, args.density)
             proposals = method.detect(item)
         else:
-            if args.density:
-                raise ValueError("--density applies to --features only (a sampled NeRF grid is alpha)")
             if args.nerf_run:
                 field = sources.field_from_run(args.nerf_run, max_res=args.max_res, bbox_from=args.bbox_from)
             else:
                 field = sources.field_from_ngp(args.ngp, max_res=args.max_res, bbox_from=args.bbox_from)
             item, proposals = method.detect_field(field)
-        written = write_outputs(args.out, item, proposals, top_k=args.top_k, export_top_k=args.export_top_k,
-                                save_grid=not args.features)
-    except (ValueError, FileNotFoundError) as e:
-        return _fail("detect", e)
+        with files.staged_dir(args.out, overwrite=args.overwrite) as staging:
+            written = write_outputs(staging, item, proposals, top_k=args.top_k,
+                                    export_top_k=args.export_top_k, save_grid=not args.features)
+    written["files"] = {k: v.replace(str(staging), str(args.out), 1) for k, v in written["files"].items()}
     print(summary(item, proposals, written))
     return 0
 

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from nerfrpn_jax.errors import MissingInputError
 from nerfrpn_jax.boxes import GridFrame
 
 
@@ -156,7 +157,7 @@ def field_from_run(run_dir, *, max_res: int = 160, bbox_from=None, max_direction
 
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
-        raise FileNotFoundError(f"{run_dir}: NeRF run folder not found")
+        raise MissingInputError(f"{run_dir}: NeRF run folder not found")
     run = run_folder.load_run(str(run_dir))
     frame, gt = _sampling_grid((run.bbox_min, run.bbox_max), max_res, bbox_from)
     directions = sampler.view_directions(run.train_cameras.forward, max_directions)
@@ -173,7 +174,7 @@ def field_from_ngp(snapshot, *, max_res: int = 160, bbox_from=None, num_directio
 
     snapshot = Path(snapshot)
     if not snapshot.is_file():
-        raise FileNotFoundError(f"{snapshot}: instant-ngp snapshot not found")
+        raise MissingInputError(f"{snapshot}: instant-ngp snapshot not found")
     snap = ngp_snapshot.import_snapshot(str(snapshot))
     frame, gt = _sampling_grid(occupied_box(snap), max_res, bbox_from)
     name = Path(bbox_from).stem if bbox_from else snapshot.name.split(".")[0]

@@ -120,11 +120,11 @@ class RunCheckpoints:
     def restore_latest(self, target_state):
         """(state, meta) of the latest checkpoint, with ``target_state``'s tree structure.
 
-        Raises FileNotFoundError when there is none.
+        Raises CheckpointError when there is none.
         """
         step = self.latest.latest_step()
         if step is None:
-            raise FileNotFoundError(f"no checkpoint under {self.latest.directory}")
+            raise CheckpointError(f"no checkpoint under {self.latest.directory}")
         return self._restore(self.latest, step, target_state)
 
     def close(self) -> None:

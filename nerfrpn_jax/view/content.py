@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from nerfrpn_jax.errors import MissingInputError
 from nerfrpn_jax.boxes import BOX_DIM, GridFrame
 
 # OpenGL camera axes (x right, y up, -z forward) -> OpenCV (x right, y down, +z forward).
@@ -206,7 +207,7 @@ def read_proposals(path, frame: GridFrame, features: str = "the features file",
     grid; keeps the best ``max_proposals`` by score."""
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: proposals file not found")
+        raise MissingInputError(f"{path}: proposals file not found")
     try:
         record = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as e:
@@ -265,10 +266,10 @@ def read_run_cameras(run_dir) -> CameraSet:
 
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
-        raise FileNotFoundError(f"{run_dir}: NeRF run folder not found")
+        raise MissingInputError(f"{run_dir}: NeRF run folder not found")
     path = run_dir / CAMERAS_FILE
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: not found ({run_dir} is not a `nerfrpn nerf fit` run folder)")
+        raise MissingInputError(f"{path}: not found ({run_dir} is not a `nerfrpn nerf fit` run folder)")
     try:
         record = json.loads(path.read_text())
         sets = [Cameras.from_dict(record[k]) for k in ("train", "test")]

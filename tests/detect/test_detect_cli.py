@@ -120,34 +120,34 @@ def test_bad_inputs_give_clear_errors(dataset, tmp_path, capsys):
     root, split = dataset
     rc, err = run_error(["detect", "--features", str(tmp_path / "nope.npz"), "--out", str(tmp_path / "o"),
                          "--method", "threshold"], capsys)
-    assert rc == 1 and "nope.npz: features file not found" in err
+    assert rc == 2 and "nope.npz: features file not found" in err
     room0 = str(root / "features" / "room_0.npz")
     rc, err = run_error(["detect", "--features", room0, "--density", "ngp_exp",
                          "--out", str(tmp_path / "o"), "--method", "threshold"], capsys)
-    assert rc == 1 and "'ngp_exp' was requested but the file records 'alpha'" in err
-    rc, err = run_error(["detect", "--features", str(root / "features" / "room_0.npz"), "--density", "bogus",
-                         "--out", str(tmp_path / "o"), "--method", "threshold"], capsys)
-    assert rc == 1 and "unknown density mode 'bogus'" in err
+    assert rc == 2 and "'ngp_exp' was requested but the file records 'alpha'" in err
+    with pytest.raises(SystemExit) as exit_info:  # a parser error: argparse exits with status 2
+        main(["detect", "--features", room0, "--density", "bogus", "--out", str(tmp_path / "o")])
+    assert exit_info.value.code == 2 and "invalid choice: 'bogus'" in capsys.readouterr().err
     lonely = tmp_path / "raw.npz"
     np.savez(lonely, rgbsigma=np.zeros((8, 8, 8, 4), np.float32), bbox_min=np.zeros(3), bbox_max=np.ones(3))
     rc, err = run_error(["detect", "--features", str(lonely), "--out", str(tmp_path / "o"),
                          "--method", "threshold"], capsys)
-    assert rc == 1 and "density convention is required" in err
+    assert rc == 2 and "density convention is required" in err
     rc, err = run_error(["eval", "--data-root", str(root), "--split-file", str(tmp_path / "none.npz"),
                          "--json", str(tmp_path / "m.json"), "--method", "threshold"], capsys)
-    assert rc == 1 and "split file not found" in err
+    assert rc == 2 and "split file not found" in err
     rc, err = run_error(["eval", "--data-root", str(tmp_path), "--split-file", str(split),
                          "--json", str(tmp_path / "m.json"), "--method", "threshold"], capsys)
-    assert rc == 1 and "features file not found" in err
+    assert rc == 2 and "features file not found" in err
     rc, err = run_error(["eval", "--data-root", str(root), "--split-file", str(split), "--split", "train",
                          "--json", str(tmp_path / "m.json"), "--method", "threshold"], capsys)
-    assert rc == 1 and "lists no scenes" in err
+    assert rc == 2 and "lists no scenes" in err
     rc, err = run_error(["detect", "--nerf-run", str(tmp_path / "no_run"), "--out", str(tmp_path / "o"),
                          "--method", "threshold"], capsys)
-    assert rc == 1 and "NeRF run folder not found" in err
+    assert rc == 2 and "NeRF run folder not found" in err
     rc, err = run_error(["detect", "--features", room0, "--out", str(tmp_path / "o"),
                          "--checkpoint", str(tmp_path)], capsys)
-    assert rc == 1 and "no checkpoint" in err
+    assert rc == 2 and "no checkpoint" in err
 
 
 def test_missing_shipped_model_is_reported(dataset, tmp_path, capsys, monkeypatch):
@@ -157,7 +157,7 @@ def test_missing_shipped_model_is_reported(dataset, tmp_path, capsys, monkeypatc
     root, split = dataset
     rc, err = run_error(["eval", "--data-root", str(root), "--split-file", str(split),
                          "--json", str(tmp_path / "m.json")], capsys)
-    assert rc == 1 and "no shipped model is installed" in err and "--method threshold" in err
+    assert rc == 2 and "no shipped model is installed" in err and "--method threshold" in err
     assert not (tmp_path / "m.json").exists()
 
 
