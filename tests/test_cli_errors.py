@@ -89,6 +89,14 @@ def bad(tmp_path_factory) -> dict[str, str]:
     p["split"] = save_split(root / "split.npz", ["a"], [], ["b"])
     p["features"] = root / "features" / "a.npz"
     p["empty_split"] = save_split(d / "empty_split.npz", [], [], [])
+    # The same scenes with no recorded density mode (as the released data), values alpha-like.
+    nomode = d / "root_nomode"
+    for sub in ("features", "obb"):
+        (nomode / sub).mkdir(parents=True)
+    _write_features(nomode / "features" / "a.npz", alpha)
+    np.save(nomode / "obb" / "a.npy", boxes)
+    p["root_nomode"] = nomode
+    p["split_nomode"] = save_split(nomode / "split.npz", [], [], ["a"])
     # Features files: truncated, garbage, wrong kinds, no mode + alpha values, tiny grid, NaN.
     good = p["features"].read_bytes()
     (d / "truncated.npz").write_bytes(good[: len(good) // 2])
@@ -189,6 +197,94 @@ CASES = [
     Case("merge-used-out", "data merge --out {used_out} --source {root}", ("{used_out}", "not empty")),
     Case("merge-bad-source-key", "data merge --out {tmp}/m1 --source {root},colour=red", ("colour",)),
     Case("merge-missing-source", "data merge --out {tmp}/m2 --source {tmp}/nope", ("nope",)),
+    # detect: inputs
+    Case("detect-truncated-features", "detect --features {npz_truncated} --out {tmp}/d1 --method threshold",
+         ("{npz_truncated}", "not a readable .npz")),
+    Case("detect-garbage-features", "detect --features {npz_garbage} --out {tmp}/d2 --method threshold",
+         ("{npz_garbage}", "expected a .npz archive")),
+    Case("detect-npy-features", "detect --features {npy} --out {tmp}/d3 --method threshold",
+         ("{npy}", "is a .npy array")),
+    Case("detect-png-features", "detect --features {png} --out {tmp}/d4 --method threshold",
+         ("{png}", "is a PNG image")),
+    Case("detect-empty-features", "detect --features {npz_empty} --out {tmp}/d5 --method threshold",
+         ("{npz_empty}", "empty file")),
+    Case("detect-nokeys-features", "detect --features {npz_nokeys} --out {tmp}/d6 --method threshold",
+         ("{npz_nokeys}", "rgbsigma")),
+    Case("detect-nan-features", "detect --features {npz_nan} --out {tmp}/d7 --method threshold",
+         ("{npz_nan}", "non-finite")),
+    Case("detect-missing-features", "detect --features {tmp}/nope.npz --out {tmp}/d8 --method threshold",
+         ("nope.npz",)),
+    Case("detect-alpha-read-as-ngp-exp",
+         "detect --features {alpha_no_mode} --density ngp_exp --out {tmp}/d9 --method threshold",
+         ("{alpha_no_mode}", "pass --density alpha")),
+    Case("detect-no-density-mode", "detect --features {alpha_no_mode} --out {tmp}/d10 --method threshold",
+         ("{alpha_no_mode}", "density convention is required")),
+    Case("detect-unknown-density", "detect --features {features} --density exp --out {tmp}/d11",
+         ("--density", "invalid choice")),
+    Case("detect-density-for-nerf-run", "detect --nerf-run {not_a_run} --density alpha --out {tmp}/d12",
+         ("--density applies to --features only",)),
+    Case("detect-missing-run", "detect --nerf-run {tmp}/nope --out {tmp}/d13 --method threshold", ("nope",)),
+    Case("detect-missing-ngp", "detect --ngp {tmp}/nope.ingp --out {tmp}/d14 --method threshold",
+         ("nope.ingp",)),
+    # detect: options and outputs
+    Case("detect-negative-top-k", "detect --features {features} --out {tmp}/d20 --top-k -1", ("--top-k", ">= 0")),
+    Case("detect-negative-export-top-k", "detect --features {features} --out {tmp}/d21 --export-top-k -5",
+         ("--export-top-k",)),
+    Case("detect-zero-max-res", "detect --nerf-run {not_a_run} --out {tmp}/d22 --max-res 0", ("--max-res",)),
+    Case("detect-bad-input-scale", "detect --features {features} --out {tmp}/d23 --input-scale 0",
+         ("--input-scale",)),
+    Case("detect-bad-alpha-threshold", "detect --features {features} --out {tmp}/d24 --alpha-threshold 2",
+         ("--alpha-threshold", "[0, 1]")),
+    Case("detect-text-top-k", "detect --features {features} --out {tmp}/d25 --top-k many",
+         ("--top-k", "'many'")),
+    Case("detect-used-out", "detect --features {features} --out {used_out} --method threshold",
+         ("{used_out}", "--overwrite")),
+    Case("detect-out-under-file", "detect --features {features} --out {under_file} --method threshold",
+         ("{a_file}", "is a file")),
+    Case("detect-out-is-file", "detect --features {features} --out {a_file} --method threshold",
+         ("{a_file}", "is a file")),
+    Case("detect-not-a-checkpoint", "detect --features {features} --out {tmp}/d26 --checkpoint {root}",
+         ("{root}", "checkpoint")),
+    # eval
+    Case("eval-negative-max-scenes", "eval --data-root {root} --split-file {split} --json {tmp}/e.json "
+         "--max-scenes -1", ("--max-scenes", ">= 1")),
+    Case("eval-zero-max-scenes", "eval --data-root {root} --split-file {split} --json {tmp}/e.json "
+         "--max-scenes 0", ("--max-scenes", ">= 1")),
+    Case("eval-json-under-file", "eval --data-root {root} --split-file {split} --json {under_file}.json "
+         "--method threshold", ("{a_file}", "is a file")),
+    Case("eval-json-suffix", "eval --data-root {root} --split-file {split} --json {tmp}/metrics.txt "
+         "--method threshold", ("--json", ".json")),
+    Case("eval-truncated-split", "eval --data-root {root} --split-file {split_truncated} --json {tmp}/e.json "
+         "--method threshold", ("{split_truncated}", "not a readable .npz")),
+    Case("eval-unknown-split", "eval --data-root {root} --split-file {split} --split dev --json {tmp}/e.json",
+         ("--split", "invalid choice")),
+    Case("eval-alpha-read-as-ngp-exp", "eval --data-root {root_nomode} --split-file {split_nomode} "
+         "--density ngp_exp --json {tmp}/e.json --method threshold", ("a.npz", "pass --density alpha")),
+    Case("eval-missing-root", "eval --data-root {tmp}/nope --split-file {split} --json {tmp}/e.json "
+         "--method threshold", ("nope",)),
+    # train
+    Case("train-config-syntax-error", "train --config {config_syntax} --workdir {tmp}/t1",
+         ("{config_syntax}", "syntax error at line 1")),
+    Case("train-config-without-get-config", "train --config {config_no_get} --workdir {tmp}/t2",
+         ("{config_no_get}", "get_config")),
+    Case("train-missing-config", "train --config {tmp}/none.py --workdir {tmp}/t3", ("none.py", "not found")),
+    Case("train-preset-on-config-without-presets",
+         "train --config configs/synth_fcos_tiny.py:hypersim --workdir {tmp}/t4", ("takes no preset",)),
+    Case("train-unknown-preset", "train --config configs/fcos_vgg19.py:nope --workdir {tmp}/t5", ("'nope'",)),
+    Case("train-unknown-override", "train --config configs/synth_fcos_tiny.py --workdir {tmp}/t6 "
+         "--config.optim.learning_rat=1", ("learning_rat",)),
+    Case("train-no-workdir", "train --config configs/synth_fcos_tiny.py", ("--workdir",)),
+    Case("train-workdir-under-file", "train --config configs/synth_fcos_tiny.py --workdir {under_file} "
+         "--config.data.root={root}", ("{a_file}", "is a file")),
+    Case("train-no-data-root", "train --config configs/synth_fcos_tiny.py --workdir {tmp}/t7",
+         ("--config.data.root",)),
+    Case("train-missing-data-root", "train --config configs/synth_fcos_tiny.py --workdir {tmp}/t8 "
+         "--config.data.root={tmp}/nope", ("nope",)),
+    # view
+    Case("view-truncated-features", "view --features {npz_truncated} --export {tmp}/v.html",
+         ("{npz_truncated}",)),
+    Case("view-bad-proposals", "view --features {features} --proposals {png} --export {tmp}/v2.html",
+         ("{png}",)),
 ]
 
 

@@ -135,6 +135,13 @@ class RunCheckpoints:
             self._closed = True
 
 
+def saved_latest_step(workdir) -> int | None:
+    """The step of the newest ``checkpoints/latest/<step>`` of ``workdir`` (None if none), read
+    from the folder names without opening a manager (which would create the folders)."""
+    steps = _step_dirs(Path(workdir) / CHECKPOINTS_DIR / LATEST_DIR)
+    return int(steps[-1].name) if steps else None
+
+
 def _step_dirs(directory: Path) -> list[Path]:
     if not directory.is_dir():
         return []

@@ -43,7 +43,7 @@ from nerfrpn_jax import files
 from nerfrpn_jax.errors import InputError
 from nerfrpn_jax.train import config_utils, input_pipeline, optim
 from nerfrpn_jax.train import step as step_lib
-from nerfrpn_jax.train.checkpoint import CONFIG_FILE, RunCheckpoints
+from nerfrpn_jax.train.checkpoint import CONFIG_FILE, RunCheckpoints, saved_latest_step
 from nerfrpn_jax.train.state import (
     TrainableModel,
     TrainState,
@@ -280,27 +280,20 @@ def train(
     if pmap_devices is not None and jax.process_count() > 1:
         raise TrainSetupError("an explicit device list is only supported in a single-process run")
     workdir = Path(workdir)
-    existed, fresh = workdir.exists(), not workdir.exists() or files.is_empty_dir(workdir)
+    latest = saved_latest_step(workdir)
+    if latest is not None and not resume:
+        raise TrainSetupError(
+            f"{workdir} already holds checkpoints (latest step {latest}): "
+            "pass --resume to continue that run, or use a new --workdir"
+        )
+    # Data, model and batch geometry are checked before anything is written to the workdir.
+    setup = _prepare(config, source=source, model=model,
+                     local_devices=len(pmap_devices or jax.local_devices()))
     workdir.mkdir(parents=True, exist_ok=True)
     checkpoints = RunCheckpoints(workdir, keep=config.train.keep_checkpoints,
                                  best_metric=config.eval.best_metric)
     try:
-        if checkpoints.latest_step() is not None and not resume:
-            raise TrainSetupError(
-                f"{workdir} already holds checkpoints (latest step {checkpoints.latest_step()}): "
-                "pass --resume to continue that run, or use a new --workdir"
-            )
-        setup = _prepare(config, source=source, model=model,
-                         local_devices=len(pmap_devices or jax.local_devices()))
         return _Run(config, workdir, setup, checkpoints, pmap_devices, resume).loop(progress)
-    except BaseException:
-        # A start that failed before its first checkpoint leaves the workdir as it found it.
-        if fresh and checkpoints.latest_step() is None and jax.process_index() == 0:
-            checkpoints.close()
-            files.clear_dir(workdir)
-            if not existed:
-                workdir.rmdir()
-        raise
     finally:
         checkpoints.close()
 

@@ -20,11 +20,11 @@ OpenGL axes (x right, y up, looking along -z).
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 
 import numpy as np
 
+from nerfrpn_jax import files
 from nerfrpn_jax.errors import MissingInputError
 from nerfrpn_jax.boxes import BOX_DIM, GridFrame
 
@@ -208,10 +208,7 @@ def read_proposals(path, frame: GridFrame, features: str = "the features file",
     path = Path(path)
     if not path.is_file():
         raise MissingInputError(f"{path}: proposals file not found")
-    try:
-        record = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise ValueError(f"{path}: cannot read proposals JSON ({e})") from e
+    record = files.read_json(path, "proposals file")
     if not isinstance(record, dict) or not isinstance(record.get("proposals"), list) or "frame" not in record:
         raise ValueError(f"{path}: expected a proposals.json of `nerfrpn detect` (keys frame, proposals)")
     try:
@@ -270,10 +267,10 @@ def read_run_cameras(run_dir) -> CameraSet:
     path = run_dir / CAMERAS_FILE
     if not path.is_file():
         raise MissingInputError(f"{path}: not found ({run_dir} is not a `nerfrpn nerf fit` run folder)")
+    record = files.read_json(path, "cameras file")
     try:
-        record = json.loads(path.read_text())
         sets = [Cameras.from_dict(record[k]) for k in ("train", "test")]
-    except (OSError, json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+    except (KeyError, TypeError, ValueError) as e:
         raise ValueError(f"{path}: expected keys train and test with c2w, fx, fy, cx, cy, width, height, "
                          f"names ({e})") from e
     c2w = np.concatenate([c.c2w for c in sets]).reshape(-1, 4, 4).copy()
