@@ -17,7 +17,7 @@ longest side of the training grids).
 `ModelMethod.detect` on a (W, L, H, 4) grid, per stage (each compiled ahead of time once
 per shape, so compile time is reported apart from run time):
 
-1. ``resample``: to the training voxel scale (`nerfrpn_jax.detect.resample`), when the
+1. ``resample``: to the training voxel scale (`nerfrpn_jax.pipeline.resample`), when the
    grid's longest side differs from ``data.max_res`` by more than 5 %;
 2. zero padding at the high end with a validity mask (`nerfrpn_jax.data.batching.pad_batch`):
    every axis to a multiple of the coarsest stride (32) and to at least the cube the model
@@ -52,7 +52,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from nerfrpn_jax.detect.proposals import Heatmap, Proposals
-from nerfrpn_jax.detect.resample import DEFAULT_TOLERANCE, Resampling, plan_resampling, resample_grid
+from nerfrpn_jax.pipeline.resample import DEFAULT_TOLERANCE, Resampling, plan_resampling, resample_grid
 from nerfrpn_jax.detect.sources import FieldInput, GridInput
 
 SHIPPED_DIR = Path(__file__).resolve().parent.parent / "assets" / "shipped"

@@ -12,7 +12,7 @@ from detect_helpers import rasterise, room, write_dataset
 from nerfrpn_jax.boxes import GridFrame
 from nerfrpn_jax.cli import main
 from nerfrpn_jax.detect import inference
-from nerfrpn_jax.detect.resample import plan_resampling, resample_grid
+from nerfrpn_jax.pipeline.resample import plan_resampling, resample_grid
 from nerfrpn_jax.detect.sources import GridInput
 
 TRAINED_MAX_RES = 32

@@ -7,7 +7,7 @@ import pytest
 from detect_helpers import iou_matrix, rasterise
 from nerfrpn_jax.boxes import GridFrame
 from nerfrpn_jax.detect.baseline import ThresholdConfig, threshold_detect
-from nerfrpn_jax.detect.resample import plan_resampling, resample_grid
+from nerfrpn_jax.pipeline.resample import plan_resampling, resample_grid
 
 
 def test_plan_scales_the_longest_side_isotropically():

@@ -30,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from nerfrpn_jax.boxes import BOX_DIM, GridFrame
+from nerfrpn_jax.boxes.convention import array_module
 
 # Grids within this relative difference of the trained scale are used as they are.
 DEFAULT_TOLERANCE = 0.05
@@ -58,21 +59,23 @@ class Resampling:
         """(3,) float: the input grid's extent in resampled voxels, ``input_shape * s``."""
         return np.asarray(self.input_shape, np.float64) * self.scale
 
-    def boxes_to_input(self, boxes) -> np.ndarray:
+    def boxes_to_input(self, boxes):
         """(..., 7) boxes in resampled voxels -> (..., 7) boxes in input voxels."""
         return self._scale_boxes(boxes, 1.0 / self.scale)
 
-    def boxes_to_output(self, boxes) -> np.ndarray:
+    def boxes_to_output(self, boxes):
         """(..., 7) boxes in input voxels -> (..., 7) boxes in resampled voxels."""
         return self._scale_boxes(boxes, self.scale)
 
     @staticmethod
-    def _scale_boxes(boxes, factor: float) -> np.ndarray:
-        """Centres and sizes times ``factor``, theta unchanged."""
-        boxes = np.asarray(boxes, np.float64)
+    def _scale_boxes(boxes, factor: float):
+        """Centres and sizes times ``factor``, theta unchanged: float32 numpy for host
+        input, a jnp array of the input's dtype for jax arrays (inside a traced graph)."""
         scale = np.full(BOX_DIM, factor)
         scale[-1] = 1.0
-        return (boxes * scale).astype(np.float32)
+        if array_module(boxes) is jnp:
+            return boxes * jnp.asarray(scale, boxes.dtype)
+        return (np.asarray(boxes, np.float64) * scale).astype(np.float32)
 
     def output_frame(self, frame: GridFrame) -> GridFrame:
         """The world frame (metres) of the resampled grid of an input grid with ``frame``."""
@@ -126,9 +129,12 @@ def resample_grid(grid, plan: Resampling):
     usable inside other jitted functions).
 
     Returns:
-      (W', L', H', C) float32 with ``(W', L', H') = plan.output_shape``.
+      (W', L', H', C) with ``(W', L', H') = plan.output_shape``, in the grid's float dtype
+      (float32 for other dtypes; float64 stays float64, for finite-difference checks).
     """
-    grid = jnp.asarray(grid, jnp.float32)
+    grid = jnp.asarray(grid)
+    if not jnp.issubdtype(grid.dtype, jnp.floating):
+        grid = grid.astype(jnp.float32)
     if grid.ndim != 4 or tuple(grid.shape[:3]) != plan.input_shape:
         raise ValueError(
             f"resample_grid: grid shape {grid.shape} does not match the plan's {plan.input_shape} + (C,)")
@@ -142,7 +148,7 @@ def _resample(grid, plan: Resampling):
     # Zeros around the grid, so that voxels past its faces blend with empty space.
     pad = int(math.ceil(1.0 / plan.scale)) + 2
     padded = jnp.pad(grid, ((pad, pad), (pad, pad), (pad, pad), (0, 0)))
-    s = jnp.full((3,), plan.scale, jnp.float32)
+    s = jnp.full((3,), plan.scale, grid.dtype)
     out = jax.image.scale_and_translate(
         padded, (*plan.output_shape, grid.shape[3]), (0, 1, 2), s, -pad * s,
         method="linear", antialias=True,
