@@ -18,6 +18,7 @@ COMMAND_MODULES = (
     "nerfrpn_jax.nerf.cli",
     "nerfrpn_jax.train.cli",
     "nerfrpn_jax.detect.cli",
+    "nerfrpn_jax.pipeline.cli",
     "nerfrpn_jax.demo",
 )
 

@@ -40,6 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from nerfrpn_jax.nerf import hashgrid
+from nerfrpn_jax.nerf.edit import inside_boxes
 from nerfrpn_jax.nerf.sh import SH_DIM, sh_basis
 
 DENSITY_OUT_DIM = 16  # log density + 15 geometry features (instant-ngp's fixed width)
@@ -161,6 +162,8 @@ class FieldConfig:
       colour_activation: "exp" (instant-ngp's default, exp of the output clamped to
         [-10, 10]) or "sigmoid".
       frame: world <-> field map.
+      removed_boxes: world boxes (x, y, z, w, l, h, theta), metres, inside which the
+        density is zero (scene editing, `nerfrpn_jax.nerf.edit`); () for none.
     """
 
     grid: hashgrid.HashGridConfig
@@ -169,8 +172,11 @@ class FieldConfig:
     density_hidden_layers: int = 1
     colour_hidden_layers: int = 2
     colour_activation: str = "sigmoid"
+    removed_boxes: tuple = ()
 
     def __post_init__(self):
+        boxes = np.asarray(self.removed_boxes, np.float64).reshape(-1, 7) if len(self.removed_boxes) else ()
+        object.__setattr__(self, "removed_boxes", tuple(tuple(float(v) for v in b) for b in boxes))
         if self.colour_activation not in COLOUR_ACTIVATIONS:
             raise ValueError(
                 f"FieldConfig: colour_activation must be one of {COLOUR_ACTIVATIONS}, "
@@ -257,13 +263,16 @@ def geometry(params: Params, config: FieldConfig, points: jax.Array) -> tuple[ja
       points: (..., 3) world coordinates, metres.
 
     Returns:
-      sigma (...,) density per field unit length (0 outside the field's cube), and
+      sigma (...,) density per field unit length (0 outside the field's cube and inside
+      ``config.removed_boxes``), and
       g (..., 16) the density MLP output (g[..., 0] is log density).
     """
     u = config.frame.world_to_unit(points)
     inside = jnp.all((u >= 0.0) & (u <= 1.0), axis=-1)
     h = hashgrid.encode(params["hash"], config.grid, jnp.clip(u, 0.0, 1.0))
     g = _mlp(params["density"], h)
+    if config.removed_boxes:
+        inside &= ~inside_boxes(points, config.removed_boxes)
     sigma = jnp.where(inside, trunc_exp(g[..., 0]), 0.0)
     return sigma, g
 

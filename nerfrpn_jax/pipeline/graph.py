@@ -56,6 +56,7 @@ class SamplingPlan:
       delta: the paper's step length for alpha, field units.
       resampling: input grid -> detector voxel scale.
       padded_shape: (W', L', H') the resampled grid is zero-padded to.
+      chunk: voxels per step of the sampler's `lax.map` (`default_chunk`).
     """
 
     field_config: field_lib.FieldConfig
@@ -64,6 +65,7 @@ class SamplingPlan:
     delta: float
     resampling: Resampling
     padded_shape: tuple[int, int, int]
+    chunk: int
 
     def directions_array(self) -> np.ndarray:
         """(D, 3) float32."""
@@ -83,14 +85,27 @@ def make_plan(field_config: field_lib.FieldConfig, grid: GridFrame, directions, 
         raise ValueError(f"make_plan: directions must be (D, 3) with D >= 1, found {dirs.shape}")
     resampling = plan_resampling(grid.resolution, trained_max_res, tolerance=tolerance, scale=input_scale)
     padded = padded_shape([resampling.output_shape, (int(trained_max_res),) * 3], multiple=int(pad_multiple))
-    return SamplingPlan(field_config, grid, tuple(map(tuple, dirs.tolist())), float(delta), resampling, padded)
+    chunk = default_chunk(int(np.prod(grid.resolution)), len(dirs), field_config.width)
+    return SamplingPlan(field_config, grid, tuple(map(tuple, dirs.tolist())), float(delta), resampling, padded,
+                        chunk)
 
 
-def sample_for_detector(field_params, plan: SamplingPlan):
+def default_chunk(n_voxels: int, n_directions: int, width: int) -> int:
+    """The sampler's chunk (`nerfrpn_jax.nerf.sampler.default_chunk`), but at most a quarter
+    of the grid: with one chunk the `lax.map` loop disappears and XLA constant-folds the
+    field over the (constant) voxel centres, ~10 s of compile time for a 64^3 grid on CPU."""
+    return max(1, min(sampler.default_chunk(n_directions, width), -(-n_voxels // 4)))
+
+
+def sample_for_detector(field_params, plan: SamplingPlan, alpha_offset=None):
     """Steps 1-4: (W, L, H, 4) sampled grid (R, G, B, alpha), and the (1, W', L', H', 4)
-    padded detector input with its (1, W', L', H') bool mask."""
+    padded detector input with its (1, W', L', H') bool mask. ``alpha_offset`` (W, L, H),
+    when given, is added to the sampled alpha (its gradient is the score's sensitivity to
+    the density at each voxel, `nerfrpn_jax.pipeline.saliency`)."""
     grid = sampler.sample_grid(field_params, plan.field_config, plan.grid, plan.directions_array(),
-                               density_out="alpha", delta=plan.delta)
+                               density_out="alpha", delta=plan.delta, chunk=plan.chunk)
+    if alpha_offset is not None:
+        grid = grid.at[..., 3].add(alpha_offset)
     resampled = resample_grid(grid, plan.resampling)
     extra = [(0, p - n) for p, n in zip(plan.padded_shape, resampled.shape[:3])]
     if any(e < 0 for _, e in extra):
@@ -102,7 +117,7 @@ def sample_for_detector(field_params, plan: SamplingPlan):
 
 
 def field_to_proposals(field_params, variables, detector: Detector, plan: SamplingPlan, *,
-                       top_k: int | None = None, extras: Callable | None = None) -> dict:
+                       top_k: int | None = None, extras: Callable | None = None, alpha_offset=None) -> dict:
     """Field parameters -> proposals (module doc), pure and traceable.
 
     Args:
@@ -113,13 +128,14 @@ def field_to_proposals(field_params, variables, detector: Detector, plan: Sampli
       top_k: keep the first k of the ``post_nms_top_k`` slots (static; None: all).
       extras: optional ``fn(outputs, mask) -> pytree`` of the head's raw outputs and the
         padded mask, evaluated in the same graph (e.g. an objectness heatmap).
+      alpha_offset: optional (W, L, H) added to the sampled alpha (`sample_for_detector`).
 
     Returns:
       dict: ``boxes`` (K, 7) voxels of ``plan.grid``, ``scores`` (K,) by descending score
       (0 in invalid slots), ``valid`` (K,) bool, ``levels`` (K,) int32, ``grid`` the sampled
       (W, L, H, 4) grid, and ``extras`` when asked for.
     """
-    grid, padded, mask = sample_for_detector(field_params, plan)
+    grid, padded, mask = sample_for_detector(field_params, plan, alpha_offset)
     outputs = detector.apply(variables, padded, False)
     sizes = jnp.asarray(plan.resampling.valid_size, jnp.float32)[None]
     props = jax.tree.map(lambda a: a[0], proposals_from_outputs(detector, outputs, mask, sizes))

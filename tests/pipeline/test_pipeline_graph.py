@@ -5,7 +5,7 @@ import contextlib
 import jax
 import numpy as np
 
-from nerfrpn_jax.detect import inference
+from nerfrpn_jax.detect import inference, sources
 from nerfrpn_jax.detect.sources import FieldInput
 from nerfrpn_jax.pipeline import graph
 
@@ -44,9 +44,10 @@ def test_one_call_compiles_one_executable_and_matches_the_staged_path(field, mod
         jax.block_until_ready(fn(params, model.variables))
     assert again == [] and fn._cache_size() == 1
 
-    staged_method = inference.ModelMethod(model)
-    item, staged = staged_method.detect_field(FieldInput("tiny", params, field_config, sampling_grid,
-                                                         np.asarray(directions)))
+    # The staged path: sampling as one program, then the grid path of `nerfrpn detect --features`
+    # (resampling, host padding, network, post-processing as separate programs).
+    item = sources.sample_field(FieldInput("tiny", params, field_config, sampling_grid, np.asarray(directions)))
+    staged = inference.ModelMethod(model).detect(item)
     valid = np.asarray(out["valid"])
     assert valid.sum() == len(staged) > 0
     np.testing.assert_allclose(np.asarray(out["scores"])[valid], staged.scores, rtol=1e-5, atol=1e-6)
