@@ -3,7 +3,7 @@
   nerfrpn eval --data-root DIR --split-file FILE [--split test] [--density MODE] --json OUT.json
                [--method model|threshold] [--checkpoint CKPT]
   nerfrpn detect (--features FEATURES.npz [--density MODE] | --nerf-run RUN_DIR | --ngp SNAPSHOT)
-                 --out OUT_DIR [--method model|threshold] [--checkpoint CKPT]
+                 --out OUT_DIR [--method model|threshold] [--checkpoint CKPT] [--saliency [K]]
 
 Without --checkpoint the model method uses the shipped model (nerfrpn_jax/assets/shipped/),
 and says so clearly when none is installed. Heavy imports happen inside the run functions.
@@ -76,6 +76,9 @@ def register(subparsers) -> None:
     det.add_argument("--out", required=True, metavar="OUT_DIR", help="output folder")
     det.add_argument("--density", default=None,
                      help="density convention of --features (default: as recorded)")
+    det.add_argument("--saliency", type=int, nargs="?", const=3, default=0, metavar="K",
+                     help="with --nerf-run / --ngp and the model: also write saliency.npz and saliency.png, "
+                          "where the top K proposals' scores are most sensitive to the density (default K 3)")
     det.add_argument("--max-res", type=int, default=160,
                      help="sampling grid of --nerf-run / --ngp: voxels on the longest side (default 160)")
     det.add_argument("--bbox-from", default=None, metavar="FEATURES.npz",
@@ -134,6 +137,9 @@ def run_detect(args: argparse.Namespace) -> int:
     from nerfrpn_jax.detect import sources
 
     try:
+        if args.saliency and (args.features or args.method != "model"):
+            raise ValueError("--saliency needs --nerf-run or --ngp and --method model (it differentiates the "
+                             "one-graph function in the field)")
         method = make_method(args)
         if args.features:
             item = sources.load_features(args.features, args.density)
@@ -148,6 +154,13 @@ def run_detect(args: argparse.Namespace) -> int:
             item, proposals = method.detect_field(field)
         written = write_outputs(args.out, item, proposals, top_k=args.top_k, export_top_k=args.export_top_k,
                                 save_grid=not args.features)
+        if args.saliency:
+            from nerfrpn_jax.pipeline import saliency
+
+            result = saliency.density_saliency(field.params, method.model.variables, method.model.detector,
+                                               method.field_plan(field), top=args.saliency)
+            paths = saliency.write_saliency(args.out, result, title=item.name)
+            written["files"].update({f"saliency_{k}": str(v) for k, v in paths.items()})
     except (ValueError, FileNotFoundError) as e:
         return _fail("detect", e)
     print(summary(item, proposals, written))

@@ -35,8 +35,8 @@ per shape, so compile time is reported apart from run time):
 5. the valid boxes are mapped back to input voxels (centres and sizes divided by the
    resampling factor, theta unchanged).
 
-`ModelMethod.detect_field` samples a NeRF (`nerfrpn_jax.nerf.sampler.sample_grid`) and
-resamples it in ONE compiled graph (stage ``sampling``), then runs 2-5.
+`ModelMethod.detect_field` samples a NeRF and runs 1-5 in ONE compiled program
+(`nerfrpn_jax.pipeline.graph`, stage ``one_graph``).
 """
 
 from __future__ import annotations
@@ -363,24 +363,39 @@ class ModelMethod:
                 ("resample", plan), lambda g: resample_grid(g, plan), grid)
         return self._detect_resampled(grid, plan, item.frame, timings)
 
+    def field_plan(self, field: FieldInput):
+        """The static `nerfrpn_jax.pipeline.graph.SamplingPlan` of a field for this model."""
+        from nerfrpn_jax.pipeline import graph
+
+        return graph.make_plan(field.field_config, field.frame, field.directions,
+                               trained_max_res=self.model.trained_max_res,
+                               pad_multiple=max(self.model.detector.strides), delta=field.delta,
+                               tolerance=self.tolerance, input_scale=self.input_scale)
+
     def detect_field(self, field: FieldInput) -> tuple[GridInput, Proposals]:
-        """Samples the field and resamples it in one graph, then detects (module doc)."""
-        from nerfrpn_jax.nerf import sampler
+        """Samples the field and detects in ONE compiled program (`nerfrpn_jax.pipeline.graph`;
+        stage ``one_graph``: sampling, resampling, padding, network, post-processing)."""
+        from nerfrpn_jax.pipeline import graph
 
-        plan = self.plan(field.frame.resolution)
-
-        def sample(params):
-            grid = sampler.sample_grid(params, field.field_config, field.frame, field.directions,
-                                       density_out="alpha", delta=field.delta)
-            return grid, resample_grid(grid, plan)
-
+        detector = self.model.detector
+        plan = self.field_plan(field)
+        heat = lambda outputs, mask: level0_objectness(detector, outputs, mask)  # noqa: E731
         timings = {}
-        key = ("sample", plan, field.frame, field.field_config, field.delta, field.directions.tobytes())
-        (grid, resampled), timings["sampling"], timings["sampling_compile"] = _run_stage(
-            key, sample, field.params)
-        item = GridInput(field.name, np.asarray(grid, np.float32), field.frame, "alpha", field.gt_boxes,
-                         field.source)
-        return item, self._detect_resampled(resampled, plan, field.frame, timings)
+        out, timings["one_graph"], timings["one_graph_compile"] = _run_stage(
+            ("one_graph", plan, detector.config),
+            lambda p, v: graph.field_to_proposals(p, v, detector, plan, extras=heat), field.params,
+            self.model.variables)
+        item = GridInput(field.name, np.asarray(out["grid"], np.float32), field.frame, "alpha",
+                         field.gt_boxes, field.source)
+        valid = np.asarray(out["valid"])
+        stride = detector.strides[0]
+        heatmap = Heatmap(np.asarray(out["extras"][0]), stride / plan.resampling.scale,
+                          f"level-0 objectness (sigmoid of the logit), stride {stride}")
+        info = {**self.describe(), "resample_scale": plan.resampling.scale,
+                "resampled_shape": list(plan.resampling.output_shape),
+                "padded_shape": list(plan.padded_shape)}
+        return item, Proposals(np.asarray(out["boxes"])[valid], np.asarray(out["scores"])[valid], field.frame,
+                               self.name, self.score_kind, heatmap, timings, info)
 
     def _detect_resampled(self, grid, plan: Resampling, frame, timings: dict) -> Proposals:
         padded, mask = _pad(grid, max(self.model.detector.strides), self.model.trained_max_res)

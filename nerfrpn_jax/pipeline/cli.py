@@ -35,14 +35,16 @@ def register(subparsers) -> None:
                     "OUT/edit.json.",
     )
     src = p.add_mutually_exclusive_group(required=True)
-    src.add_argument("--nerf-run", metavar="RUN_DIR", help="a run folder of `nerfrpn nerf fit` (or of `edit`)")
+    src.add_argument("--nerf-run", metavar="RUN_DIR",
+                     help="a run folder of `nerfrpn nerf fit` (or of `edit`)")
     src.add_argument("--ngp", metavar="SNAPSHOT", help="an instant-ngp snapshot (.msgpack or .ingp)")
     p.add_argument("--capture", metavar="SCENE_DIR", default=None,
                    help="with --ngp: the capture (transforms.json) whose cameras the run folder keeps and "
                         "renders; default: 4 cameras on a ring around the field's cube")
     p.add_argument("--proposals", required=True, metavar="proposals.json", help="output of `nerfrpn detect`")
     which = p.add_mutually_exclusive_group(required=True)
-    which.add_argument("--remove", type=_ids, metavar="ID[,ID...]", help="proposal IDs (their rank in the file)")
+    which.add_argument("--remove", type=_ids, metavar="ID[,ID...]",
+                       help="proposal IDs (their rank in the file)")
     which.add_argument("--score-above", type=float, metavar="S", help="every proposal with score > S")
     p.add_argument("--out", required=True, metavar="EDITED", help="output run folder")
     p.add_argument("--margin", type=float, default=None,
@@ -76,13 +78,14 @@ def run_edit(args: argparse.Namespace) -> int:
             source = edit.source_from_ngp(args.ngp)
         if Path(args.out).resolve() == Path(args.nerf_run or args.ngp).resolve():
             raise ValueError(f"--out {args.out} is the input; write the edited field elsewhere")
-        result = edit.edit_field(source, boxes[ids], args.out, margin=margin, views=args.views, removed_ids=ids,
-                                 snapshot=not args.no_snapshot)
+        result = edit.edit_field(source, boxes[ids], args.out, margin=margin, views=args.views,
+                                 removed_ids=ids, snapshot=not args.no_snapshot)
     except (ValueError, FileNotFoundError) as e:
         print(f"nerfrpn edit: error: {e}", file=sys.stderr)
         return 2
     record = result.record
-    print(f"removed {len(ids)} box(es) {list(map(int, ids))} (margin {margin} m) from {record['source']}; wrote "
+    print(f"removed {len(ids)} box(es) {list(map(int, ids))} (margin {margin} m) from {record['source']}; "
+          "wrote "
           f"{args.out} (run folder), " + (f"{record['snapshot']}, " if "snapshot" in record else "")
           + f"{record['picture']} ({len(record['rendered_views'])} views), {edit.EDIT_FILE}")
     return 0

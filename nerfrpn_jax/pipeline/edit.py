@@ -76,7 +76,7 @@ def choose(scores, *, remove=None, score_above=None) -> np.ndarray:
     if (remove is None) == (score_above is None):
         raise ValueError("give exactly one of --remove IDS and --score-above S")
     if remove is not None:
-        ids = np.asarray(sorted(set(int(i) for i in remove)), np.int64)
+        ids = np.asarray(sorted({int(i) for i in remove}), np.int64)
         bad = ids[(ids < 0) | (ids >= n)]
         if len(bad):
             raise ValueError(f"--remove {int(bad[0])}: the proposals file has IDs 0..{n - 1}")
@@ -234,8 +234,8 @@ def fresh_run_config(field_config, bbox_min, bbox_max, *, source: str, render_co
 
 def cameras_record(cameras: rays.Cameras, data_dir: str = "") -> dict:
     """The ``cameras.json`` dict with every camera both training and "all" views."""
-    return {"train": cameras.to_dict(), "test": cameras.subset(np.zeros(0, np.int64)).to_dict(), "all": cameras.to_dict(),
-            "test_indices": [], "data_dir": data_dir}
+    return {"train": cameras.to_dict(), "test": cameras.subset(np.zeros(0, np.int64)).to_dict(),
+            "all": cameras.to_dict(), "test_indices": [], "data_dir": data_dir}
 
 
 def ring_cameras(bbox_min, bbox_max, n: int = 4, size: int = 128):
@@ -310,13 +310,15 @@ def edit_field(source: EditSource, boxes_world, out_dir, *, margin: float = DEFA
 
     cameras = rays.Cameras.from_dict(source.cameras["all"])
     if isinstance(views, int):
-        indices = np.unique(np.linspace(0, len(cameras) - 1, max(1, min(views, len(cameras)))).round().astype(int))
+        count = max(1, min(views, len(cameras)))
+        indices = np.unique(np.linspace(0, len(cameras) - 1, count).round().astype(int))
     else:
         indices = np.asarray(views, np.int64)
     background = tuple(source.train_config.background)
     before = render_views(source.params, source.field_config, before_grid, cameras, indices,
                           source.render_config, background)
-    after = render_views(source.params, edited, after_grid, cameras, indices, source.render_config, background)
+    after = render_views(source.params, edited, after_grid, cameras, indices, source.render_config,
+                         background)
     files.save_png(out_dir / PICTURE_FILE, before_after_picture(before, after))
     record = {
         "source": source.source,

@@ -31,7 +31,7 @@ Boxes are (x, y, z, w, l, h, theta) (`nerfrpn_jax.boxes`) in voxels of the sampl
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
@@ -86,8 +86,8 @@ def make_plan(field_config: field_lib.FieldConfig, grid: GridFrame, directions, 
     resampling = plan_resampling(grid.resolution, trained_max_res, tolerance=tolerance, scale=input_scale)
     padded = padded_shape([resampling.output_shape, (int(trained_max_res),) * 3], multiple=int(pad_multiple))
     chunk = default_chunk(int(np.prod(grid.resolution)), len(dirs), field_config.width)
-    return SamplingPlan(field_config, grid, tuple(map(tuple, dirs.tolist())), float(delta), resampling, padded,
-                        chunk)
+    return SamplingPlan(field_config, grid, tuple(map(tuple, dirs.tolist())), float(delta), resampling,
+                        padded, chunk)
 
 
 def default_chunk(n_voxels: int, n_directions: int, width: int) -> int:

@@ -29,24 +29,44 @@ NPZ_FILE = "saliency.npz"
 PNG_FILE = "saliency.png"
 
 
-def density_saliency(field_params, variables, detector, plan: graph.SamplingPlan, *, top: int = 3) -> dict:
+_COMPILED: dict = {}
+
+
+def _value_and_gradient(detector, plan: graph.SamplingPlan, top: int):
+    """jit of (field_params, variables, alpha_offset) -> ((score sum, proposals), d/d offset),
+    one executable per (detector config, plan, top)."""
+    key = (detector.config, plan, top)
+    if key not in _COMPILED:
+        def objective(offset, field_params, variables):
+            props = graph.field_to_proposals(field_params, variables, detector, plan, top_k=top,
+                                             alpha_offset=offset)
+            return jnp.where(props["valid"], props["scores"], 0.0).sum(), props
+
+        _COMPILED[key] = jax.jit(jax.value_and_grad(objective, has_aux=True))
+    return _COMPILED[key]
+
+
+def density_saliency(field_params, variables, detector, plan: graph.SamplingPlan, *, top: int = 3,
+                     alpha_offset=None) -> dict:
     """The gradient of the sum of the ``top`` best valid scores w.r.t. each voxel's alpha.
+
+    Args:
+      alpha_offset: optional (W, L, H) added to the sampled alpha before detection (the
+        point the gradient is taken at; default zero: the field as it is).
 
     Returns:
       dict of host numpy arrays: ``gradient`` (W, L, H) d(sum of scores)/d alpha (voxels of
       ``plan.grid``), ``top_down`` (W, L) max over z of its magnitude, ``boxes`` (top, 7)
       voxels, ``scores`` (top,), ``valid`` (top,), ``objective`` the score sum.
     """
-    def objective(offset):
-        props = graph.field_to_proposals(field_params, variables, detector, plan, top_k=top, alpha_offset=offset)
-        return jnp.where(props["valid"], props["scores"], 0.0).sum(), props
-
-    zeros = jnp.zeros(plan.grid.resolution, jnp.result_type(float))
-    (value, props), gradient = jax.jit(jax.value_and_grad(objective, has_aux=True))(zeros)
+    if alpha_offset is None:
+        alpha_offset = np.zeros(plan.grid.resolution, np.float32)
+    (value, props), gradient = _value_and_gradient(detector, plan, top)(
+        jnp.asarray(alpha_offset), field_params, variables)
     gradient = np.asarray(gradient)
-    return {"gradient": gradient, "top_down": np.abs(gradient).max(axis=2), "boxes": np.asarray(props["boxes"]),
-            "scores": np.asarray(props["scores"]), "valid": np.asarray(props["valid"]),
-            "objective": float(value)}
+    return {"gradient": gradient, "top_down": np.abs(gradient).max(axis=2),
+            "boxes": np.asarray(props["boxes"]), "scores": np.asarray(props["scores"]),
+            "valid": np.asarray(props["valid"]), "objective": float(value)}
 
 
 def write_saliency(out_dir, saliency: dict, *, title: str = "") -> dict[str, Path]:
@@ -72,13 +92,14 @@ def write_saliency(out_dir, saliency: dict, *, title: str = "") -> dict[str, Pat
     image = ax.imshow(top_down.T, origin="lower", extent=(0, w, 0, l), cmap="magma")
     fig.colorbar(image, ax=ax, fraction=0.046, pad=0.04, label="max over z of |d score / d alpha|")
     boxes = saliency["boxes"][valid]
-    for rank, corners in enumerate(np.asarray(box_corners_bev(np.asarray(boxes, np.float32))) if len(boxes) else []):
+    outlines = np.asarray(box_corners_bev(np.asarray(boxes, np.float32))) if len(boxes) else []
+    for rank, corners in enumerate(outlines):
         ax.add_patch(Polygon(corners, closed=True, fill=False, edgecolor="#00e5ff", linewidth=1.5))
         ax.text(*corners.mean(axis=0), f"#{rank}", color="#00e5ff", fontsize=8, ha="center", va="center")
     ax.set_xlabel("x (voxels)")
     ax.set_ylabel("y (voxels)")
     scores = ", ".join(f"{s:.3f}" for s in saliency["scores"][valid])
-    ax.set_title((title + "\n" if title else "") + f"score sensitivity to density, top {len(boxes)} ({scores})",
-                 fontsize=9)
+    what = f"score sensitivity to density, top {len(boxes)} ({scores})"
+    ax.set_title((title + "\n" if title else "") + what, fontsize=9)
     paths["png"] = files.save_figure(fig, out / PNG_FILE, dpi=110, bbox_inches="tight")
     return paths

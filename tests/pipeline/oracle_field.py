@@ -50,7 +50,10 @@ def oracle_field(rgbsigma, frame, border: int = 2):
     sigma = -np.log1p(-alpha) / (vs * scale)
     solid = alpha > 0.05
     nearest = ndimage.distance_transform_edt(~solid, return_distances=False, return_indices=True)
-    rgb = np.clip(rgbsigma[..., :3][tuple(nearest)], 1e-3, 1 - 1e-3) if solid.any() else np.full(alpha.shape + (3,), 0.5)
+    if solid.any():
+        rgb = np.clip(rgbsigma[..., :3][tuple(nearest)], 1e-3, 1 - 1e-3)
+    else:
+        rgb = np.full(alpha.shape + (3,), 0.5)
     features = np.concatenate([np.log(np.maximum(sigma, SIGMA_MIN))[..., None], np.log(rgb / (1 - rgb))], -1)
     lattice = np.zeros((n, n, n, 4), np.float64)  # indexed by q axes (y, z, x of the world)
     lattice[..., 0] = math.log(SIGMA_MIN)

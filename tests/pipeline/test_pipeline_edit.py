@@ -65,7 +65,8 @@ def test_edit_writes_a_run_folder_a_snapshot_and_a_picture(room):
     np.testing.assert_allclose(np.asarray(edited.field_config.removed_boxes), expected, atol=1e-5)
     record = json.loads((out / edit.EDIT_FILE).read_text())
     assert record["removed_ids"] == [target] and record["margin_m"] == MARGIN
-    assert main(["nerf", "render", "--run", str(out), "--out", str(room["tmp"] / "frame.png"), "--frame", "0"]) == 0
+    frame_png = str(room["tmp"] / "frame.png")
+    assert main(["nerf", "render", "--run", str(out), "--out", frame_png, "--frame", "0"]) == 0
 
     snap = ngp_snapshot.import_snapshot(str(out / edit.SNAPSHOT_FILE))
     size = snap.density_grid.shape[1]
@@ -93,11 +94,15 @@ def test_removed_object_reveals_what_lies_behind_it_and_nothing_else_changes(roo
     scene, target = room["scene"], room["target"]
     before_run, after_run = train.load_run(str(room["run"])), train.load_run(str(room["out"]))
     cameras = before_run.test_cameras if len(before_run.test_cameras) else before_run.train_cameras
-    render = lambda r: edit.render_views(r.params, r.field_config, r.grid, cameras, room["views"],  # noqa: E731
-                                         r.render_config, (0.0, 0.0, 0.0))
+
+    def render(r):
+        return edit.render_views(r.params, r.field_config, r.grid, cameras, room["views"], r.render_config,
+                                 (0.0, 0.0, 0.0))
+
     before, after = render(before_run), render(after_run)
     without = _mesh_without(scene, target)
-    clear_of = nerf_edit.enlarge(np.asarray(after_run.field_config.removed_boxes), scene.frame.voxel_size.max())
+    voxel = float(scene.frame.voxel_size.max())
+    clear_of = nerf_edit.enlarge(np.asarray(after_run.field_config.removed_boxes), voxel)
     n_target = n_other = n_exact = 0
     for view, (rgb0, d0), (rgb1, d1) in zip(room["views"], before, after):
         o, d = (a.reshape(-1, 3).astype(np.float64) for a in rays.camera_rays(cameras, view))
@@ -112,11 +117,13 @@ def test_removed_object_reveals_what_lies_behind_it_and_nothing_else_changes(roo
             assert np.mean(np.abs(d1[hit] - t_behind[hit]) < DEPTH_TOLERANCE) >= 0.9
             assert np.median(np.abs(d1[hit] - t_behind[hit])) < DEPTH_TOLERANCE
         # Pixels of the other objects whose rays stay clear of the removed box (grown by one
-        # voxel, the field's blur) are unchanged: most exactly, a few within 1 cm and 0.03 in
-        # RGB (rays through occupancy cells the edit recomputed, in front of or behind the
-        # hit, place their samples differently).
+        # voxel, the field's blur) up to where the field's ray ends (a thin lamp pole can be
+        # half transparent in the 64-voxel field: the ray then ends behind it) are unchanged:
+        # most exactly, a few within 1 cm and 0.03 in RGB (rays through occupancy cells the
+        # edit recomputed place their samples differently).
         steps = np.linspace(0.0, 1.0, 256)[None, :, None]
-        path = o[:, None] + np.minimum(t_full, 50.0)[:, None, None] * steps * d[:, None]
+        reach = np.minimum(np.maximum(t_full, d0), 50.0) + voxel
+        path = o[:, None] + reach[:, None, None] * steps * d[:, None]
         crosses = np.asarray(nerf_edit.inside_boxes(path, clear_of)).any(axis=1)
         other = (owner >= 0) & (owner != target) & ~crosses
         np.testing.assert_allclose(d1[other], d0[other], atol=1e-2)
@@ -141,7 +148,8 @@ def test_detecting_on_the_edited_field_no_longer_proposes_the_object(room):
     for run_dir in (room["run"], room["out"]):
         run = train.load_run(str(run_dir))
         plan = graph.make_plan(run.field_config, scene.frame, sampler.sphere_directions(4),
-                               trained_max_res=model.trained_max_res, pad_multiple=max(model.detector.strides))
+                               trained_max_res=model.trained_max_res,
+                               pad_multiple=max(model.detector.strides))
         props = jax.device_get(graph.compile_proposals(model.detector, plan, top_k=TOP_K)(run.params,
                                                                                            model.variables))
         boxes = props["boxes"][props["valid"]]

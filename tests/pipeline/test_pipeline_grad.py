@@ -38,16 +38,22 @@ def test_score_gradients_match_central_differences(field, model, sampling_grid, 
             scores = jnp.where(props["valid"], props["scores"], 0.0)
             return jnp.stack([scores[0], scores.sum()])
 
-        forward = jax.jit(objectives)
-        values = np.asarray(forward(params))
+        def values_and_gradients(p):
+            """Both objectives and their reverse-mode gradients (one executable, also used
+            for the finite differences)."""
+            values, vjp = jax.vjp(objectives, p)
+            return values, [vjp(jnp.eye(2, dtype=values.dtype)[i])[0] for i in range(2)]
+
+        compiled = jax.jit(values_and_gradients)
+        values, gradients = compiled(params)
         assert values.dtype == np.float64 and values[0] > 0
-        jacobian = jax.jit(jax.jacrev(objectives))(params)  # per leaf (2, *leaf.shape)
         for seed, parts in enumerate((["hash"], ["density", "colour"])):
             v = random_direction(params, parts, seed)
-            analytic = sum(np.tensordot(np.asarray(j), a, axes=a.ndim)
-                           for j, a in zip(jax.tree.leaves(jacobian), jax.tree.leaves(v)))
-            step = lambda s: jax.tree.map(lambda p, d: p + s * d, params, v)  # noqa: E731
-            numeric = (np.asarray(forward(step(EPS))) - np.asarray(forward(step(-EPS)))) / (2 * EPS)
+            analytic = np.array([sum(float(np.vdot(np.asarray(g), a)) for g, a in
+                                     zip(jax.tree.leaves(grad), jax.tree.leaves(v))) for grad in gradients])
+            plus = compiled(jax.tree.map(lambda p, d: p + EPS * d, params, v))[0]
+            minus = compiled(jax.tree.map(lambda p, d: p - EPS * d, params, v))[0]
+            numeric = (np.asarray(plus) - np.asarray(minus)) / (2 * EPS)
             assert np.all(np.abs(numeric) > 1e-8), (parts, numeric)
             np.testing.assert_allclose(analytic, numeric, rtol=1e-3, err_msg=f"direction in {parts}")
     finally:

@@ -26,31 +26,31 @@ def count_compiles():
         jax.monitoring.unregister_event_duration_listener(listen)
 
 
-def make_plan(model, field_config, sampling_grid, directions):
-    return graph.make_plan(field_config, sampling_grid, directions, trained_max_res=model.trained_max_res,
-                           pad_multiple=max(model.detector.strides))
-
-
 def test_one_call_compiles_one_executable_and_matches_the_staged_path(field, model, sampling_grid,
                                                                       directions):
+    """`ModelMethod.detect_field` (what `nerfrpn detect --nerf-run / --ngp` runs) is the
+    one-graph function: the first call compiles one executable, the second none; its
+    proposals are those of sampling, then the grid path (resampling, host padding, network
+    and post-processing as separate programs)."""
     params, field_config = field
-    plan = make_plan(model, field_config, sampling_grid, directions)
+    plan = graph.make_plan(field_config, sampling_grid, directions, trained_max_res=model.trained_max_res,
+                           pad_multiple=max(model.detector.strides))
     assert plan.resampling.output_shape == (32, 24, 16) and plan.padded_shape == (32, 32, 32)
-    fn = graph.compile_proposals(model.detector, plan)
+    method = inference.ModelMethod(model)
+    field_input = FieldInput("tiny", params, field_config, sampling_grid, np.asarray(directions))
     with count_compiles() as compiles:
-        out = jax.block_until_ready(fn(params, model.variables))
-    assert len(compiles) == 1
+        item, one = method.detect_field(field_input)
+    assert len(compiles) == 1 and set(one.timings) == {"one_graph", "one_graph_compile"}
     with count_compiles() as again:
-        jax.block_until_ready(fn(params, model.variables))
-    assert again == [] and fn._cache_size() == 1
+        _, repeat = method.detect_field(field_input)
+    assert again == []
+    np.testing.assert_array_equal(repeat.boxes, one.boxes)
 
-    # The staged path: sampling as one program, then the grid path of `nerfrpn detect --features`
-    # (resampling, host padding, network, post-processing as separate programs).
-    item = sources.sample_field(FieldInput("tiny", params, field_config, sampling_grid, np.asarray(directions)))
-    staged = inference.ModelMethod(model).detect(item)
-    valid = np.asarray(out["valid"])
-    assert valid.sum() == len(staged) > 0
-    np.testing.assert_allclose(np.asarray(out["scores"])[valid], staged.scores, rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(np.asarray(out["boxes"])[valid], staged.boxes, rtol=1e-4, atol=1e-4)
-    np.testing.assert_allclose(np.asarray(out["grid"]), item.grid, rtol=1e-6, atol=1e-6)
-    assert not np.asarray(out["valid"])[valid.sum():].any()
+    staged_item = sources.sample_field(field_input)
+    staged = method.detect(staged_item)
+    assert len(one) == len(staged) > 0
+    np.testing.assert_allclose(one.scores, staged.scores, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(one.boxes, staged.boxes, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(item.grid, staged_item.grid, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(one.heatmap.values, staged.heatmap.values, rtol=1e-5, atol=1e-6)
+    assert one.heatmap.cell_voxels == staged.heatmap.cell_voxels

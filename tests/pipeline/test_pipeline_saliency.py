@@ -1,8 +1,6 @@
 """Density saliency: the per-voxel gradient is the derivative of the top scores (checked by
 central differences along it) and is written as an array and a top-down picture."""
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 from nerfrpn_jax.pipeline import graph, saliency
@@ -21,18 +19,16 @@ def test_saliency_is_the_scores_derivative_and_is_written(field, model, sampling
     assert result["valid"].sum() == TOP
 
     # The objective is the sum of the top scores; a step along the gradient raises it by
-    # |gradient| per unit step (central difference, float32).
-    def objective(offset):
-        props = graph.field_to_proposals(params, model.variables, model.detector, plan, top_k=TOP,
-                                         alpha_offset=offset)
-        return jnp.where(props["valid"], props["scores"], 0.0).sum()
-
-    forward = jax.jit(objective)
+    # |gradient| per unit step (central difference, float32, the same executable).
     direction = gradient / np.linalg.norm(gradient)
     h = 1e-2
-    numeric = (float(forward(h * direction)) - float(forward(-h * direction))) / (2 * h)
+
+    def value(offset):
+        return saliency.density_saliency(params, model.variables, model.detector, plan, top=TOP,
+                                         alpha_offset=offset)["objective"]
+
+    numeric = (value(h * direction) - value(-h * direction)) / (2 * h)
     np.testing.assert_allclose(numeric, np.linalg.norm(gradient), rtol=0.03)
-    np.testing.assert_allclose(float(forward(np.zeros_like(gradient))), result["objective"], rtol=1e-6)
 
     paths = saliency.write_saliency(tmp_path, result, title="tiny")
     with np.load(paths["npz"]) as data:
@@ -41,3 +37,12 @@ def test_saliency_is_the_scores_derivative_and_is_written(field, model, sampling
     from PIL import Image
 
     assert Image.open(paths["png"]).size[0] > 100
+
+
+def test_detect_saliency_needs_a_field_and_the_model(tmp_path, capsys):
+    from nerfrpn_jax.cli import main
+
+    features = tmp_path / "grid.npz"
+    np.savez(features, rgbsigma=np.zeros((8, 8, 8, 4), np.float32), bbox_min=np.zeros(3), bbox_max=np.ones(3))
+    assert main(["detect", "--features", str(features), "--out", str(tmp_path / "o"), "--saliency"]) == 1
+    assert "--saliency needs --nerf-run or --ngp" in capsys.readouterr().err
