@@ -389,7 +389,7 @@ class ModelMethod:
                          field.gt_boxes, field.source)
         valid = np.asarray(out["valid"])
         stride = detector.strides[0]
-        heatmap = Heatmap(np.asarray(out["extras"][0]), stride / plan.resampling.scale,
+        heatmap = Heatmap(np.asarray(out["extras"])[0], stride / plan.resampling.scale,
                           f"level-0 objectness (sigmoid of the logit), stride {stride}")
         info = {**self.describe(), "resample_scale": plan.resampling.scale,
                 "resampled_shape": list(plan.resampling.output_shape),

@@ -134,6 +134,7 @@ def test_removed_object_reveals_what_lies_behind_it_and_nothing_else_changes(roo
     assert n_target > 100 and n_other > 100 and n_exact >= 0.95 * n_other
 
 
+@pytest.mark.slow  # two compiles of the shipped model's 64^3 graph (the edit changes the static field)
 def test_detecting_on_the_edited_field_no_longer_proposes_the_object(room):
     import jax
 
