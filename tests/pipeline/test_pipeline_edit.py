@@ -175,3 +175,27 @@ def test_edit_rejects_bad_input_with_one_line(room, capsys):
                "--out", str(room["tmp"] / "bad")]
     assert main(missing) == 2
     assert not (room["tmp"] / "bad").exists()
+
+
+@pytest.mark.slow  # renders two 128 x 128 ring views
+def test_edit_an_instant_ngp_snapshot(tmp_path):
+    """--ngp: the snapshot becomes a run folder (ring cameras around its cube), edited."""
+    from conftest import tiny_field
+    from nerfrpn_jax.boxes import GridFrame
+    from nerfrpn_jax.detect.proposals import Proposals, save_proposals
+
+    params, config = tiny_field()
+    snapshot = tmp_path / "tiny.ingp"
+    ngp_snapshot.export_snapshot(str(snapshot), params, config, density_grid=False)
+    frame = GridFrame((0.0, 0.0, 0.0), (2.0, 1.5, 1.0), (20, 15, 10))
+    save_proposals(tmp_path / "det", Proposals(np.array([[10.0, 7.5, 5.0, 6.0, 4.0, 4.0, 0.3]]), [0.9], frame,
+                                               "labels", "hand-made"))
+    out = tmp_path / "edited"
+    assert main(["edit", "--ngp", str(snapshot), "--proposals", str(tmp_path / "det" / "proposals.json"),
+                 "--score-above", "0.5", "--out", str(out), "--views", "1", "--no-snapshot"]) == 0
+    run = train.load_run(str(out))
+    np.testing.assert_allclose(run.field_config.removed_boxes[0],
+                               [1.0, 0.75, 0.5, 0.6 + 2 * edit.DEFAULT_MARGIN, 0.4 + 2 * edit.DEFAULT_MARGIN,
+                                0.4 + 2 * edit.DEFAULT_MARGIN, 0.3], atol=1e-5)
+    assert len(run.train_cameras) == 4 and (out / edit.PICTURE_FILE).is_file()
+    assert not (out / edit.SNAPSHOT_FILE).exists()
