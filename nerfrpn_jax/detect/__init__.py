@@ -1,13 +1,13 @@
 """Detection for users: `nerfrpn eval`, `nerfrpn detect`, the threshold baseline.
 
 Modules: `baseline` (alpha threshold + room-structure removal + connected components,
-`ThresholdMethod`), `resample` (to a detector's training voxel scale and back),
-`inference` (checkpoint / shipped-model loading, `ModelMethod`: network and
+`ThresholdMethod`), `inference` (checkpoint / shipped-model loading, `ModelMethod`: network and
 post-processing), `sources` (features files, NeRF runs, instant-ngp snapshots),
 `proposals` (the result type and its JSON / npz files), `visualize` (PNG pictures,
 .ply / .glb boxes), `evaluate` (a method over a dataset split, `evaluate_proposals`),
-`cli` (the two commands). Names below are imported lazily so that ``nerfrpn --help``
-does not pull in jax.
+`cli` (the two commands). Resampling to a detector's voxel scale lives in
+`nerfrpn_jax.pipeline.resample`, next to the one-graph function that also uses it. Names
+below are imported lazily so that ``nerfrpn --help`` does not pull in jax.
 """
 
 import importlib
@@ -16,9 +16,6 @@ _EXPORTS = {
     "ThresholdConfig": "baseline",
     "ThresholdMethod": "baseline",
     "threshold_detect": "baseline",
-    "Resampling": "resample",
-    "plan_resampling": "resample",
-    "resample_grid": "resample",
     "CheckpointError": "inference",
     "ShippedModelMissing": "inference",
     "SHIPPED_DIR": "inference",
