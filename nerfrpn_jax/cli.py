@@ -31,6 +31,7 @@ COMMAND_MODULES = (
     "nerfrpn_jax.train.cli",
     "nerfrpn_jax.detect.cli",
     "nerfrpn_jax.view.cli",
+    "nerfrpn_jax.pipeline.cli",
     "nerfrpn_jax.demo",
 )
 

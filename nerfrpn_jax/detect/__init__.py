@@ -1,14 +1,14 @@
 """Detection for users: `nerfrpn eval`, `nerfrpn detect`, the threshold baseline.
 
 Modules: `baseline` (alpha threshold + room-structure removal + connected components,
-`ThresholdMethod`), `resample` (to a detector's training voxel scale and back),
-`inference` (`ModelMethod`: a trained detector's network and post-processing; the
-checkpoint and the shipped model are read by `nerfrpn_jax.train.trained_model`),
-`sources` (features files, NeRF runs, instant-ngp snapshots), `proposals` (the result
-type and its JSON / npz files), `visualize` (PNG pictures, .ply / .glb boxes),
-`split_eval` (a method evaluated over a dataset split, `evaluate_proposals`),
-`cli` (the two commands). Names below are imported lazily so that ``nerfrpn --help``
-does not pull in jax.
+`ThresholdMethod`), `inference` (`ModelMethod`: a trained detector's network and
+post-processing; the checkpoint and the shipped model are read by
+`nerfrpn_jax.train.trained_model`), `sources` (features files, NeRF runs, instant-ngp
+snapshots), `proposals` (the result type and its JSON / npz files), `visualize` (PNG
+pictures, .ply / .glb boxes), `split_eval` (a method evaluated over a dataset split,
+`evaluate_proposals`), `cli` (the two commands). Resampling to a detector's voxel scale
+lives in `nerfrpn_jax.pipeline.resample`, next to the one-graph function that also uses it.
+Names below are imported lazily so that ``nerfrpn --help`` does not pull in jax.
 """
 
 import importlib
@@ -17,9 +17,6 @@ _EXPORTS = {
     "ThresholdConfig": "baseline",
     "ThresholdMethod": "baseline",
     "threshold_detect": "baseline",
-    "Resampling": "resample",
-    "plan_resampling": "resample",
-    "resample_grid": "resample",
     "ModelMethod": "inference",
     "GridInput": "sources",
     "FieldInput": "sources",

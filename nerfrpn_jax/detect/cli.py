@@ -3,7 +3,7 @@
   nerfrpn eval --data-root DIR --split-file FILE [--split test] [--density MODE] --json OUT.json
                [--method model|threshold] [--checkpoint CKPT]
   nerfrpn detect (--features FEATURES.npz [--density MODE] | --nerf-run RUN_DIR | --ngp SNAPSHOT)
-                 --out OUT_DIR [--method model|threshold] [--checkpoint CKPT]
+                 --out OUT_DIR [--method model|threshold] [--checkpoint CKPT] [--saliency [K]]
 
 Without --checkpoint the model method uses the shipped model (nerfrpn_jax/assets/shipped/),
 and says so clearly when none is installed. Outputs are checked before any work: `detect`
@@ -92,6 +92,10 @@ def register(subparsers) -> None:
                      help="replace a non-empty OUT_DIR entirely (nothing of the old content is kept)")
     det.add_argument("--density", default=None, choices=DENSITY_MODES,
                      help="density convention of --features (default: as recorded)")
+    det.add_argument("--saliency", type=argtypes.positive_int, nargs="?", const=3, default=0, metavar="K",
+                     help="with --nerf-run / --ngp and the model: also write saliency.npz and saliency.png, "
+                          "where the top K proposals' scores are most sensitive to the density (K 3 when "
+                          "the flag has no value)")
     det.add_argument("--max-res", type=argtypes.int_range(16, 1024), default=160,
                      help="sampling grid of --nerf-run / --ngp: voxels on the longest side (default 160)")
     det.add_argument("--bbox-from", default=None, metavar="FEATURES.npz",
@@ -161,6 +165,9 @@ def run_detect(args: argparse.Namespace) -> int:
 
     if args.density and not args.features:
         raise InputError("--density applies to --features only (a sampled NeRF grid is alpha)")
+    if args.saliency and (args.features or args.method != "model"):
+        raise InputError("--saliency needs --nerf-run or --ngp and --method model (it differentiates the "
+                         "one-graph function in the field)")
     files.check_output_dir(args.out, overwrite=args.overwrite)
     with _library_errors():
         method = make_method(args)
@@ -176,6 +183,13 @@ def run_detect(args: argparse.Namespace) -> int:
         with files.staged_dir(args.out, overwrite=args.overwrite) as staging:
             written = write_outputs(staging, item, proposals, top_k=args.top_k,
                                     export_top_k=args.export_top_k, save_grid=not args.features)
+            if args.saliency:
+                from nerfrpn_jax.pipeline import saliency
+
+                result = saliency.density_saliency(field.params, method.model.variables, method.model.detector,
+                                                   method.field_plan(field), top=args.saliency)
+                paths = saliency.write_saliency(staging, result, title=item.name)
+                written["files"].update({f"saliency_{k}": str(v) for k, v in paths.items()})
     written["files"] = {k: v.replace(str(staging), str(args.out), 1) for k, v in written["files"].items()}
     print(summary(item, proposals, written))
     return 0
