@@ -25,16 +25,47 @@ P is 16 (current tiny-cuda-nn) or 8 (older CUTLASS builds); the reader computes 
 layouts, checks ``n_params`` against them and reports which one matched. Padded input
 columns are read as zero-input weights (dropped); padded output rows are dropped.
 
-Frames: a world point p (the transforms.json frame, metres) is ``q = (p_y, p_z, p_x) *
-scale + offset`` in instant-ngp's space, and the network sees ``(q - (0.5 - a/2)) / a`` with
-``a = aabb_scale``: exactly `nerfrpn_jax.nerf.field.FieldFrame`, so an imported field is a
-regular field and is sampled with the same sampler.
+Frames (instant-ngp's rules; file named with each). A world point ``p`` is a point of the
+transforms.json frame (metres by convention):
 
-Activations are not stored by instant-ngp: density is exp, colour is exp of the output
-clamped to [-10, 10] (its defaults). Our exporter also writes
-``snapshot.nerf.rgb_activation`` as a string ("exp" or "sigmoid") for our own fields;
-the reader honours it when present (strings, or instant-ngp's enum 2 = logistic,
-3 = exponential).
+1. ``include/neural-graphics-primitives/nerf_loader.h``, ``nerf_position_to_ngp``:
+   ``rv = p * scale + offset`` with ``offset`` a vector in WORLD axis order, THEN the axis cycle
+   ``q = (rv.y, rv.z, rv.x)``. So ``q = cycle(p) * scale + cycle(offset)``: our
+   `FieldFrame` (which adds its offset after the cycle) holds ``cycle(offset)``, and the
+   snapshot's ``snapshot.nerf.dataset.offset`` is ``uncycle(FieldFrame.offset)``.
+   Camera matrices go the same way (``nerf_matrix_to_ngp``: columns 1 and 2 negated, the
+   translation scaled and offset, then the rows cycled). ``from_mitsuba`` frames are refused.
+2. ``src/testbed_nerf.cu``, ``load_nerf_post``: the field's box is the cube of side
+   ``a = min(2^(NERF_CASCADES - 1), aabb_scale) = aabb_scale`` (a power of two <= 128) centred
+   at (0.5, 0.5, 0.5); ``include/neural-graphics-primitives/nerf_device.cuh``,
+   ``warp_position``: the network sees ``u = (q - (0.5 - a/2)) / a`` in [0, 1]^3.
+3. ``src/nerf_loader.cu``, ``load_nerf``: the dataset frame starts at ``scale = NERF_SCALE =
+   0.33``, ``offset = (0.5, 0.5, 0.5)``, ``aabb_scale = 1``; a transforms.json overrides
+   them with its ``scale``, ``aabb_scale``, ``offset`` (3 numbers, or one for all axes) and
+   then ``aabb`` ([[min], [max]] world), which sets ``scale = 1 / longest side`` and ``offset
+   = 0.5 - centre * scale`` and so wins over ``scale`` / ``offset``. `ngp_frame_from_transforms`.
+4. ``src/testbed.cu``, ``load_snapshot``: a snapshot loaded alone takes its frame from
+   ``snapshot.nerf.dataset`` (scale, offset, aabb_scale) and ``snapshot.nerf.aabb_scale``;
+   loaded together with a transforms.json, instant-ngp keeps the json's frame, so the two
+   must agree (`import-ngp --transforms` checks it).
+5. ``src/testbed.cu``, ``reset_network``: without ``per_level_scale`` it is
+   ``exp(ln(2048 * aabb_scale / base_resolution) / (n_levels - 1))``; ``n_features`` (total)
+   may replace ``n_levels`` (``n_levels = n_features / n_features_per_level``).
+
+Activations (``src/testbed_nerf.cu``, ``load_nerf_post``; ``nerf_device.cuh``): density is
+``exp`` of output 0; colour is ``logistic`` (sigmoid) unless ``snapshot.nerf.dataset.is_hdr``
+is true, then ``exp`` of the output clamped to [-10, 10]. Our exporter also writes
+``snapshot.nerf.rgb_activation`` ("exp" or "sigmoid"); the reader honours it when present
+(strings, or instant-ngp's enum 2 = logistic, 3 = exponential) and writes ``is_hdr`` to match.
+
+Layout of what `export_snapshot` writes: the keys instant-ngp's ``load_snapshot`` reads back
+(``src/testbed.cu`` and ``include/neural-graphics-primitives/json_binding.h`` at instant-ngp
+commit abe236e, February 2026, snapshot format version 1; tiny-cuda-nn's ``Trainer::serialize``
+for ``n_params`` / ``params_type`` / ``params_binary``): ``snapshot.version``, ``mode``
+"nerf", ``density_grid_size`` 128 (always), ``density_grid_binary`` (empty when omitted: an
+untrained grid), ``training_step``, ``loss``, ``aabb``, ``render_aabb``, ``up_dir``,
+``nerf.rgb`` batch counters, and ``nerf.dataset`` with the cameras (``xforms`` in
+instant-ngp's space, ``metadata`` focal length / principal point / resolution / lens).
 """
 
 from __future__ import annotations
@@ -54,6 +85,10 @@ from nerfrpn_jax.nerf.sh import SH_DEGREE, SH_DIM
 
 PADDINGS = (16, 8)
 DENSITY_GRID_SIZE = 128
+SNAPSHOT_FORMAT_VERSION = 1  # instant-ngp's src/testbed.cu
+NERF_SCALE = 0.33  # instant-ngp's default dataset scale (nerf_loader.h)
+NERF_OFFSET = (0.5, 0.5, 0.5)  # its default dataset offset, world axis order
+MAX_AABB_SCALE = 128  # 2^(NERF_CASCADES - 1), NERF_CASCADES = 8
 _GZIP_MAGIC = b"\x1f\x8b"
 _ZLIB_FIRST = 0x78
 _ACTIVATION_ENUM = {0: "none", 1: "relu", 2: "sigmoid", 3: "exp"}
@@ -203,6 +238,86 @@ def decode_density_grid(data: bytes, size: int) -> np.ndarray:
     return flat[:, m].reshape(-1, size, size, size)
 
 
+# ----------------------------------------------------------------------------- frames
+
+
+def frame_from_ngp(scale: float, offset, aabb_scale: float, where: str = "snapshot") -> field_lib.FieldFrame:
+    """Our `FieldFrame` of an instant-ngp dataset frame (rule 1 of the module docstring).
+
+    Args:
+      scale: instant-ngp's dataset scale.
+      offset: its dataset offset, WORLD axis order: 3 numbers, or one number for all axes.
+      aabb_scale: side of the cube in instant-ngp units (a power of two, 1 to 128).
+    """
+    off = np.asarray(offset, np.float64).reshape(-1)
+    if off.size == 1:
+        off = np.repeat(off, 3)
+    if off.size != 3 or not np.isfinite(off).all():
+        raise SnapshotError(f"{where}: offset must be 3 finite numbers (or one), found {offset!r}")
+    check_aabb_scale(aabb_scale, where)
+    return field_lib.FieldFrame(float(scale), tuple(field_lib.cycle_axes(off)), float(aabb_scale))
+
+
+def ngp_offset(frame: field_lib.FieldFrame) -> list[float]:
+    """instant-ngp's dataset offset (world axis order) of our frame: ``uncycle(frame.offset)``."""
+    return [float(v) for v in field_lib.uncycle_axes(np.asarray(frame.offset, np.float64))]
+
+
+def check_aabb_scale(aabb_scale: float, where: str) -> None:
+    """instant-ngp accepts only powers of two up to 128 (``load_nerf_post``)."""
+    a = float(aabb_scale)
+    if not (1 <= a <= MAX_AABB_SCALE and a == int(a) and (int(a) & (int(a) - 1)) == 0):
+        raise SnapshotError(f"{where}: aabb_scale {aabb_scale} is not a power of two in 1..{MAX_AABB_SCALE}")
+
+
+def ngp_frame_from_transforms(meta: dict, path: str = "transforms.json") -> tuple[field_lib.FieldFrame, tuple]:
+    """The frame instant-ngp gives a capture (rule 3 of the module docstring).
+
+    Returns:
+      (frame, keys): the `FieldFrame`, and the names of the json keys that set it (empty when
+      instant-ngp's defaults apply: scale 0.33, offset 0.5, aabb_scale 1).
+
+    Raises:
+      SnapshotError (a ValueError): a key of the wrong shape, a non-positive scale, an
+        aabb_scale that is not a power of two in 1..128, or ``from_mitsuba`` frames.
+    """
+    if bool(meta.get("from_mitsuba", False)) or "normal_mts_args" in meta:
+        raise SnapshotError(f"{path}: from_mitsuba frames (no axis cycle) are not supported")
+    scale, offset, aabb_scale = NERF_SCALE, np.asarray(NERF_OFFSET, np.float64), 1.0
+    keys = tuple(k for k in ("scale", "aabb_scale", "offset", "aabb") if k in meta)
+    try:
+        if "scale" in meta:
+            scale = float(meta["scale"])
+        if "aabb_scale" in meta:
+            aabb_scale = float(meta["aabb_scale"])
+        if "offset" in meta:
+            offset = np.asarray(meta["offset"], np.float64).reshape(-1)
+        if "aabb" in meta:
+            box = np.asarray(meta["aabb"], np.float64)
+            if box.shape != (2, 3):
+                raise SnapshotError(f"{path}: 'aabb' must be [[3 mins], [3 maxs]], found shape {box.shape}")
+            scale = 1.0 / max(float(np.abs(box[1] - box[0]).max()), 1e-6)
+            offset = 0.5 - (box[0] + box[1]) / 2.0 * scale
+    except (TypeError, ValueError) as e:
+        if isinstance(e, SnapshotError):
+            raise
+        raise SnapshotError(f"{path}: scale / offset / aabb_scale / aabb must be numbers ({e})") from None
+    if not (math.isfinite(scale) and scale > 0):
+        raise SnapshotError(f"{path}: scale must be finite and > 0, found {scale}")
+    return frame_from_ngp(scale, offset, aabb_scale, path), keys
+
+
+def ngp_matrix(c2w: np.ndarray, frame: field_lib.FieldFrame) -> np.ndarray:
+    """(..., 4, 4) camera-to-world (transforms.json, OpenGL axes) -> (..., 3, 4) instant-ngp
+    camera matrix (``nerf_matrix_to_ngp``: columns 1 and 2 negated, translation scaled and
+    offset in world order, then rows cycled y, z, x)."""
+    m = np.array(c2w, np.float64)[..., :3, :4]
+    m[..., :, 1] *= -1.0
+    m[..., :, 2] *= -1.0
+    m[..., :, 3] = m[..., :, 3] * frame.scale + np.asarray(ngp_offset(frame))
+    return m[..., (1, 2, 0), :]
+
+
 # ----------------------------------------------------------------------------- reading
 
 
@@ -276,8 +391,8 @@ def _activation(snap: dict) -> str:
     value = _get(snap, "snapshot.nerf.rgb_activation", "", None, required=False)
     if value is None:
         value = _get(snap, "nerf.rgb_activation", "", None, required=False)
-    if value is None:
-        return "exp"
+    if value is None:  # instant-ngp: logistic unless the dataset is HDR (load_nerf_post)
+        return "exp" if bool(_get(snap, "snapshot.nerf.dataset.is_hdr", "", False, required=False)) else "sigmoid"
     if isinstance(value, int):
         value = _ACTIVATION_ENUM.get(value, str(value))
     value = {"logistic": "sigmoid", "exponential": "exp"}.get(str(value).lower(), str(value).lower())
@@ -304,9 +419,16 @@ def import_snapshot(path: str) -> ImportedSnapshot:
     aabb_scale = float(
         _get(snap, "snapshot.nerf.aabb_scale", path, None, required=False)
         or _get(snap, "snapshot.nerf.dataset.aabb_scale", path, None, required=False)
-        or _get(snap, "nerf.aabb_scale", path, 1.0, required=False)
+        or 1.0
     )
-    n_levels = int(enc.get("n_levels", 16))
+    n_per_level = int(enc.get("n_features_per_level", 2))
+    if int(enc.get("n_features", 0)) > 0:  # instant-ngp's alternative to n_levels (testbed.cu)
+        if int(enc["n_features"]) % n_per_level:
+            raise SnapshotError(f"{path}: encoding.n_features {enc['n_features']} is not a multiple of "
+                                f"n_features_per_level {n_per_level}")
+        n_levels = int(enc["n_features"]) // n_per_level
+    else:
+        n_levels = int(enc.get("n_levels", 16))
     base = int(enc.get("base_resolution", 16))
     if "per_level_scale" in enc:
         b, b_source = float(enc["per_level_scale"]), "stored"
@@ -315,7 +437,7 @@ def import_snapshot(path: str) -> ImportedSnapshot:
         b_source = "recomputed from 2048 * aabb_scale"
     grid = hashgrid.HashGridConfig(
         n_levels=n_levels,
-        n_features=int(enc.get("n_features_per_level", 2)),
+        n_features=n_per_level,
         log2_table_size=int(enc.get("log2_hashmap_size", 19)),
         base_resolution=base,
         per_level_scale=b,
@@ -331,11 +453,13 @@ def import_snapshot(path: str) -> ImportedSnapshot:
     degree = _find_sh_degree(snap.get("dir_encoding", {"otype": "SphericalHarmonics", "degree": 4}))
     if degree != SH_DEGREE:
         raise SnapshotError(f"{path}: direction encoding SH degree {degree}; expected {SH_DEGREE}")
-    scale = float(_get(snap, "snapshot.nerf.dataset.scale", path, 0.33, required=False))
-    offset = _get(snap, "snapshot.nerf.dataset.offset", path, [0.5, 0.5, 0.5], required=False)
+    if bool(_get(snap, "snapshot.nerf.dataset.from_mitsuba", path, False, required=False)):
+        raise SnapshotError(f"{path}: snapshot.nerf.dataset.from_mitsuba frames (no axis cycle) are not supported")
+    scale = float(_get(snap, "snapshot.nerf.dataset.scale", path, NERF_SCALE, required=False))
+    offset = _get(snap, "snapshot.nerf.dataset.offset", path, list(NERF_OFFSET), required=False)
     config = field_lib.FieldConfig(
         grid=grid,
-        frame=field_lib.FieldFrame(scale, tuple(float(v) for v in offset), aabb_scale),
+        frame=frame_from_ngp(scale, offset, aabb_scale, path),
         width=width,
         density_hidden_layers=int(net.get("n_hidden_layers", 1)),
         colour_hidden_layers=int(rgb_net.get("n_hidden_layers", 2)),
@@ -378,12 +502,65 @@ def import_snapshot(path: str) -> ImportedSnapshot:
         "layout_matched": f"padding {padding}",
         "aabb_scale": aabb_scale,
         "scale": scale,
-        "offset": list(config.frame.offset),
+        "offset_world_order": ngp_offset(config.frame),
+        "colour_activation": config.colour_activation,
     }
     return ImportedSnapshot(config, params, padding, density_grid, info)
 
 
 # ----------------------------------------------------------------------------- writing
+
+
+def _lens_json(model: str, coeffs, where: str) -> dict:
+    """instant-ngp's lens object (json_binding.h) of one of our lenses."""
+    k1, k2, k3, k4, p1, p2 = (float(c) for c in coeffs)
+    if model == "OPENCV":
+        if k3 != 0.0:
+            raise ValueError(f"export_snapshot: {where}: instant-ngp's OpenCV lens has no k3 (found {k3})")
+        return {"is_fisheye": False, "k1": k1, "k2": k2, "p1": p1, "p2": p2}
+    if model == "OPENCV_FISHEYE":
+        return {"is_fisheye": True, "k1": k1, "k2": k2, "k3": k3, "k4": k4}
+    return {}
+
+
+def dataset_json(config: field_lib.FieldConfig, cameras=None) -> dict:
+    """``snapshot.nerf.dataset`` as instant-ngp's ``from_json(NerfDataset)`` reads it.
+
+    Args:
+      cameras: optional `nerfrpn_jax.nerf.rays.Cameras` (the training views): written as
+        ``xforms`` (instant-ngp space, `ngp_matrix`), ``paths`` and per-image ``metadata``.
+    """
+    frame = config.frame
+    lo, hi = [0.5 - frame.aabb_scale / 2.0] * 3, [0.5 + frame.aabb_scale / 2.0] * 3
+    out = {
+        "n_images": 0, "paths": [], "xforms": [], "metadata": [],
+        "render_aabb": {"min": lo, "max": hi},
+        "render_aabb_to_local": np.eye(3).tolist(),
+        "up": [0.0, 1.0, 0.0],  # world +z (our generator's up) after the axis cycle
+        "offset": ngp_offset(frame),
+        "envmap_resolution": [0, 0],
+        "scale": float(frame.scale),
+        "aabb_scale": int(frame.aabb_scale),
+        "from_mitsuba": False,
+        # instant-ngp picks the colour activation from is_hdr (load_nerf_post).
+        "is_hdr": config.colour_activation == "exp",
+        "wants_importance_sampling": True,
+        "n_extra_learnable_dims": 0,
+    }
+    if cameras is not None and len(cameras):
+        m = ngp_matrix(cameras.c2w, frame)
+        out["n_images"] = len(cameras)
+        out["paths"] = [str(n) for n in cameras.names]
+        out["xforms"] = [{"start": x.tolist(), "end": x.tolist()} for x in m]
+        out["metadata"] = [
+            {"focal_length": [float(cameras.fx[i]), float(cameras.fy[i])],
+             "principal_point": [float(cameras.cx[i] / cameras.width), float(cameras.cy[i] / cameras.height)],
+             "resolution": [int(cameras.width), int(cameras.height)],
+             "rolling_shutter": [0.0, 0.0, 0.0, 0.0],
+             "lens": _lens_json(cameras.models[i], cameras.distortion[i], f"camera {i}")}
+            for i in range(len(cameras))
+        ]
+    return out
 
 
 def export_snapshot(
@@ -395,18 +572,24 @@ def export_snapshot(
     compression: Optional[str] = None,
     density_grid: bool = True,
     write_per_level_scale: bool = True,
+    cameras=None,
+    training_step: int = 0,
+    loss: float = 0.0,
 ) -> dict:
-    """Writes our field as an instant-ngp snapshot (atomically).
+    """Writes our field as an instant-ngp snapshot (atomically), in the layout of the module
+    docstring (what instant-ngp's ``load_snapshot`` reads).
 
     Args:
       path: output file; ``compression`` defaults to "gzip" for .ingp, else "none".
       params, config: the field.
-      padding: MLP width padding P (16 or 8).
+      padding: MLP width padding P (16 or 8; instant-ngp's FullyFusedMLP uses 16).
       compression: "gzip", "zlib" or "none".
       density_grid: also write the 128^3 density grid (costs 128^3 field evaluations per
-        cascade).
+        cascade); without it an empty grid is written (instant-ngp: never populated).
       write_per_level_scale: store ``per_level_scale`` (instant-ngp recomputes it from
         aabb_scale when absent; only omit it when the config uses that value).
+      cameras: optional training cameras for ``snapshot.nerf.dataset``.
+      training_step, loss: stored as ``snapshot.training_step`` / ``snapshot.loss``.
 
     Returns:
       the snapshot dict that was written.
@@ -418,6 +601,10 @@ def export_snapshot(
     compression = compression or ("gzip" if path.endswith(".ingp") else "none")
     if compression not in ("gzip", "zlib", "none"):
         raise ValueError(f"export_snapshot: compression must be gzip, zlib or none, found {compression!r}")
+    try:
+        check_aabb_scale(config.frame.aabb_scale, "export_snapshot")
+    except SnapshotError as e:
+        raise ValueError(str(e)) from None
     g = config.grid
     if not write_per_level_scale:
         b = math.exp(math.log(2048.0 * config.frame.aabb_scale / g.base_resolution) / (g.n_levels - 1))
@@ -441,23 +628,33 @@ def export_snapshot(
         return {"otype": "FullyFusedMLP", "activation": "ReLU", "output_activation": "None",
                 "n_neurons": config.width, "n_hidden_layers": hidden}
 
+    a = config.frame.aabb_scale
+    cube = {"min": [0.5 - a / 2.0] * 3, "max": [0.5 + a / 2.0] * 3}
+    grid_binary = b""
+    if density_grid:
+        grid_binary = encode_density_grid(density_grid_from_field(params, config))
     snapshot = {
+        "version": SNAPSHOT_FORMAT_VERSION,
+        "mode": "nerf",
         "n_params": int(flat.size),
         "params_type": "__half",
         "params_binary": flat.astype("<f2").tobytes(),
+        "density_grid_size": DENSITY_GRID_SIZE,
+        "density_grid_binary": grid_binary,
+        "training_step": int(training_step),
+        "loss": float(loss),
+        "aabb": cube,
+        "render_aabb": cube,
+        "render_aabb_to_local": np.eye(3).tolist(),
+        "up_dir": [0.0, 1.0, 0.0],
         "nerf": {
-            "aabb_scale": float(config.frame.aabb_scale),
+            "aabb_scale": int(a),
             "rgb_activation": config.colour_activation,
-            "dataset": {
-                "scale": float(config.frame.scale),
-                "offset": [float(v) for v in config.frame.offset],
-                "aabb_scale": float(config.frame.aabb_scale),
-            },
+            "rgb": {"rays_per_batch": 4096, "measured_batch_size": 0,
+                    "measured_batch_size_before_compaction": 0},
+            "dataset": dataset_json(config, cameras),
         },
     }
-    if density_grid:
-        snapshot["density_grid_size"] = DENSITY_GRID_SIZE
-        snapshot["density_grid_binary"] = encode_density_grid(density_grid_from_field(params, config))
     snap = {
         "encoding": encoding,
         "network": mlp(config.density_hidden_layers),

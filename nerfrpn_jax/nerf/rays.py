@@ -10,6 +10,16 @@ The file follows the instant-ngp / nerfstudio convention:
   looks along -z), optionally ``depth_file_path`` (a .npy of metres, or a 16-bit PNG of
   ``depth_unit_scale_factor`` metres per unit, 1e-3 by default). Depth is z-depth along
   the camera axis unless the file says ``"depth_type": "ray"`` (distance along the ray);
+* the lens (`nerfrpn_jax.nerf.camera_models` owns these keys): ``camera_model`` "PINHOLE",
+  "OPENCV" or "OPENCV_FISHEYE" with ``k1 k2 k3 k4 p1 p2``, at the top level or per frame
+  (nerfstudio, COLMAP converters), or instant-ngp's non-zero ``k1 ..`` with ``is_fisheye``;
+  rays of distorted cameras are undistorted exactly (float64 Newton), an unsupported model is
+  an error;
+* ``applied_transform`` (nerfstudio): the 3x4 (or 4x4) map from the original (COLMAP) frame to
+  the file's frame. The poses are already in the file's frame, so it changes no ray; it is
+  checked (finite, rigid) and kept in `Capture.applied_transform`;
+* ``scale``, ``offset``, ``aabb_scale``, ``aabb`` (instant-ngp's dataset frame): read by
+  `nerfrpn_jax.nerf.ngp_snapshot.ngp_frame_from_transforms` into `Capture.ngp_frame`;
 * the scene box, world metres: ``bbox_min`` / ``bbox_max`` (our generator) or
   ``aabb`` = [[xmin, ymin, zmin], [xmax, ymax, zmax]]. Without one, the box of the camera
   centres enlarged by `CAMERA_BOX_MARGIN` of its diagonal is used (and reported as such).
@@ -33,6 +43,8 @@ from typing import Optional
 
 import numpy as np
 
+from nerfrpn_jax.nerf import camera_models
+
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".PNG", ".JPG", ".JPEG")
 CAMERA_BOX_MARGIN = 0.1
 DEFAULT_DEPTH_UNIT = 1e-3  # metres per unit of an integer depth PNG (nerfstudio's default)
@@ -40,13 +52,15 @@ DEFAULT_DEPTH_UNIT = 1e-3  # metres per unit of an integer depth PNG (nerfstudio
 
 @dataclasses.dataclass
 class Cameras:
-    """Pinhole cameras, all of one image size.
+    """Cameras, all of one image size, each with its lens (`camera_models`).
 
     Attributes:
       c2w: (N, 4, 4) float64 camera-to-world, OpenGL axes.
       fx, fy, cx, cy: (N,) float64 focal lengths and principal point, pixels.
       width, height: image size in pixels.
       names: (N,) the frames' file paths as written in the json.
+      models: (N,) lens model names (`camera_models.MODELS`); None: all PINHOLE.
+      distortion: (N, 6) float64 coefficients k1 k2 k3 k4 p1 p2; None: all zero.
     """
 
     c2w: np.ndarray
@@ -57,6 +71,19 @@ class Cameras:
     width: int
     height: int
     names: list
+    models: Optional[list] = None
+    distortion: Optional[np.ndarray] = None
+
+    def __post_init__(self):
+        n = len(self.c2w)
+        if self.models is None:
+            self.models = [camera_models.PINHOLE] * n
+        self.models = [str(m) for m in self.models]
+        if self.distortion is None:
+            self.distortion = np.zeros((n, len(camera_models.COEFF_KEYS)))
+        self.distortion = np.asarray(self.distortion, np.float64).reshape(n, len(camera_models.COEFF_KEYS))
+        if len(self.models) != n:
+            raise ValueError(f"Cameras: {len(self.models)} lens models for {n} cameras")
 
     def __len__(self) -> int:
         return len(self.c2w)
@@ -77,13 +104,15 @@ class Cameras:
         return Cameras(
             self.c2w[idx], self.fx[idx], self.fy[idx], self.cx[idx], self.cy[idx],
             self.width, self.height, [self.names[i] for i in idx],
+            [self.models[i] for i in idx], self.distortion[idx],
         )
 
     def to_dict(self) -> dict:
         return {
             "c2w": self.c2w.tolist(), "fx": self.fx.tolist(), "fy": self.fy.tolist(),
             "cx": self.cx.tolist(), "cy": self.cy.tolist(), "width": self.width,
-            "height": self.height, "names": list(self.names),
+            "height": self.height, "names": list(self.names), "models": list(self.models),
+            "distortion": self.distortion.tolist(),
         }
 
     @classmethod
@@ -92,6 +121,7 @@ class Cameras:
             np.asarray(d["c2w"], np.float64), np.asarray(d["fx"], np.float64),
             np.asarray(d["fy"], np.float64), np.asarray(d["cx"], np.float64),
             np.asarray(d["cy"], np.float64), int(d["width"]), int(d["height"]), list(d["names"]),
+            d.get("models"), None if d.get("distortion") is None else np.asarray(d["distortion"], np.float64),
         )
 
 
@@ -114,8 +144,9 @@ class PosedImages:
 
 
 @dataclasses.dataclass
-class Scene:
-    """A scene folder: training views, held-out views, and the world box.
+class Capture:
+    """A posed image set read from a scene folder: training views, held-out views, the world
+    box, and the frame keys of the json.
 
     Attributes:
       train, test: posed images (``test`` may have zero frames).
@@ -124,6 +155,12 @@ class Scene:
       path: the json(s) read.
       all_cameras: every frame's camera in file order (train file, then test file).
       test_indices: (M,) positions of the held-out frames in ``all_cameras``.
+      applied_transform: (4, 4) float64 map from the original (e.g. COLMAP) frame to the
+        json's (world) frame, nerfstudio's ``applied_transform``; None when absent.
+      ngp_frame: the `FieldFrame` instant-ngp would place this capture in (its ``scale``,
+        ``offset``, ``aabb_scale``, ``aabb`` keys and defaults), see
+        `nerfrpn_jax.nerf.ngp_snapshot.ngp_frame_from_transforms`.
+      ngp_frame_keys: which of those keys the json sets (empty: instant-ngp's defaults).
     """
 
     train: PosedImages
@@ -134,6 +171,9 @@ class Scene:
     path: str
     all_cameras: Cameras
     test_indices: np.ndarray
+    applied_transform: Optional[np.ndarray]
+    ngp_frame: object
+    ngp_frame_keys: tuple
 
 
 def _fail(path: str, where: str, message: str):
@@ -257,7 +297,7 @@ def read_posed_images(json_path: str, with_depth: bool = True) -> tuple[PosedIma
     folder = os.path.dirname(os.path.abspath(json_path))
     depth_unit = float(meta.get("depth_unit_scale_factor", DEFAULT_DEPTH_UNIT))
     ray_depth = meta.get("depth_type", "z") == "ray"
-    images, poses, intrinsics, names, depths = [], [], [], [], []
+    images, poses, intrinsics, names, depths, models, distortion = [], [], [], [], [], [], []
     size = None
     for i, frame in enumerate(meta["frames"]):
         if not isinstance(frame, dict) or "file_path" not in frame:
@@ -277,6 +317,9 @@ def read_posed_images(json_path: str, with_depth: bool = True) -> tuple[PosedIma
         elif (w, h) != size:
             _fail(json_path, where, f"image is {w}x{h}, earlier frames are {size[0]}x{size[1]}")
         intrinsics.append(_intrinsics(meta, frame, w, h, where, json_path))
+        model, coeffs = camera_models.read_lens(meta, frame, f"{json_path}: {where}")
+        models.append(model)
+        distortion.append(coeffs)
         poses.append(pose)
         images.append(image)
         names.append(str(frame["file_path"]))
@@ -293,8 +336,14 @@ def read_posed_images(json_path: str, with_depth: bool = True) -> tuple[PosedIma
         _fail(json_path, "frame 0", "has no depth_file_path while later frames do")
     intr = np.asarray(intrinsics, np.float64)
     cameras = Cameras(
-        np.stack(poses), intr[:, 0], intr[:, 1], intr[:, 2], intr[:, 3], size[0], size[1], names
+        np.stack(poses), intr[:, 0], intr[:, 1], intr[:, 2], intr[:, 3], size[0], size[1], names,
+        models, np.stack(distortion),
     )
+    for i in range(len(cameras)):  # a lens that cannot be inverted fails here, naming the frame
+        try:
+            _camera_directions(cameras, i)
+        except camera_models.LensError as e:
+            raise camera_models.LensError(f"{json_path}: {e}") from None
     stack = np.stack(images)
     rgb = stack[..., :3].astype(np.float32) / 255.0
     alpha = stack[..., 3].astype(np.float32) / 255.0 if stack.shape[-1] == 4 else None
@@ -308,12 +357,16 @@ def read_posed_images(json_path: str, with_depth: bool = True) -> tuple[PosedIma
 
 
 def _ray_length_per_z(cameras: Cameras) -> np.ndarray:
-    """(N, H, W) |d_cam| for the camera-frame ray d_cam = ((u - cx)/fx, -(v - cy)/fy, -1)."""
-    u = np.arange(cameras.width) + 0.5
-    v = np.arange(cameras.height) + 0.5
-    du = (u[None, None, :] - cameras.cx[:, None, None]) / cameras.fx[:, None, None]
-    dv = (v[None, :, None] - cameras.cy[:, None, None]) / cameras.fy[:, None, None]
-    return np.sqrt(du**2 + dv**2 + 1.0)
+    """(N, H, W) ray length per unit z-depth, ``1 / |cos|`` of each pixel's ray to the axis."""
+    return np.stack([1.0 / np.abs(_camera_directions(cameras, i)[..., 2]) for i in range(len(cameras))])
+
+
+def _camera_directions(cameras: Cameras, i: int) -> np.ndarray:
+    """(H, W, 3) float64 unit directions of camera i's pixel centres, camera frame (OpenGL)."""
+    return camera_models.pixel_directions(
+        cameras.models[i], cameras.distortion[i], cameras.fx[i], cameras.fy[i], cameras.cx[i],
+        cameras.cy[i], cameras.width, cameras.height, where=f"camera {i} ({cameras.names[i]})",
+    )
 
 
 def scene_box(meta: dict, cameras: Cameras, json_path: str) -> tuple[np.ndarray, np.ndarray, str]:
@@ -339,7 +392,7 @@ def scene_box(meta: dict, cameras: Cameras, json_path: str) -> tuple[np.ndarray,
     return lo, hi, source
 
 
-def read_scene(scene_dir: str, holdout_every: int = 8, with_depth: bool = True) -> Scene:
+def read_scene(scene_dir: str, holdout_every: int = 8, with_depth: bool = True) -> Capture:
     """Reads a scene folder (see the module docstring).
 
     With a single ``transforms.json``, the frames listed in its ``test_filenames`` are held
@@ -375,8 +428,37 @@ def read_scene(scene_dir: str, holdout_every: int = 8, with_depth: bool = True) 
         test_indices = np.arange(n_train, n_train + len(test.cameras))
     else:
         raise ValueError(f"{scene_dir}: no transforms.json or transforms_train.json")
+    from nerfrpn_jax.nerf import ngp_snapshot
+
     lo, hi, source = scene_box(meta, train.cameras, path)
-    return Scene(train, test, lo, hi, source, path, all_cameras, test_indices)
+    applied = read_applied_transform(meta, path)
+    frame, keys = ngp_snapshot.ngp_frame_from_transforms(meta, path)
+    return Capture(train, test, lo, hi, source, path, all_cameras, test_indices, applied, frame, keys)
+
+
+def read_applied_transform(meta: dict, json_path: str) -> Optional[np.ndarray]:
+    """nerfstudio's ``applied_transform`` as a (4, 4) float64 matrix, or None when absent.
+
+    Raises:
+      ValueError: not 3x4 / 4x4, non-finite, a 4x4 whose last row is not (0, 0, 0, 1), or a
+        rotation part that is not orthonormal with determinant +1 (to 1e-4).
+    """
+    if "applied_transform" not in meta:
+        return None
+    try:
+        m = np.asarray(meta["applied_transform"], np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{json_path}: applied_transform is not a numeric matrix") from None
+    if m.shape not in ((3, 4), (4, 4)) or not np.isfinite(m).all():
+        raise ValueError(f"{json_path}: applied_transform must be a finite 3x4 or 4x4 matrix, found shape {m.shape}")
+    if m.shape == (4, 4) and not np.allclose(m[3], [0, 0, 0, 1]):
+        raise ValueError(f"{json_path}: applied_transform last row must be (0, 0, 0, 1), found {m[3].tolist()}")
+    r = m[:3, :3]
+    if not (np.allclose(r @ r.T, np.eye(3), atol=1e-4) and np.linalg.det(r) > 0):
+        raise ValueError(f"{json_path}: applied_transform rotation is not a rotation (R R^T = I, det +1)")
+    out = np.eye(4)
+    out[:3] = m[:3]
+    return out
 
 
 def _concat_cameras(a: Cameras, b: Cameras) -> Cameras:
@@ -385,7 +467,8 @@ def _concat_cameras(a: Cameras, b: Cameras) -> Cameras:
     return Cameras(
         np.concatenate([a.c2w, b.c2w]), np.concatenate([a.fx, b.fx]), np.concatenate([a.fy, b.fy]),
         np.concatenate([a.cx, b.cx]), np.concatenate([a.cy, b.cy]), a.width, a.height,
-        list(a.names) + list(b.names),
+        list(a.names) + list(b.names), list(a.models) + list(b.models),
+        np.concatenate([a.distortion, b.distortion]),
     )
 
 
@@ -406,11 +489,7 @@ def camera_rays(cameras: Cameras, index: int | None = None) -> tuple[np.ndarray,
       origins, directions: float32 (N, H, W, 3) (or (H, W, 3) for one camera).
     """
     cams = cameras if index is None else cameras.subset([index])
-    u = np.arange(cams.width) + 0.5
-    v = np.arange(cams.height) + 0.5
-    du = (u[None, None, :] - cams.cx[:, None, None]) / cams.fx[:, None, None]
-    dv = -(v[None, :, None] - cams.cy[:, None, None]) / cams.fy[:, None, None]
-    d_cam = np.stack(np.broadcast_arrays(du, dv, -np.ones_like(du)), axis=-1)  # (N, H, W, 3)
+    d_cam = np.stack([_camera_directions(cams, i) for i in range(len(cams))])  # (N, H, W, 3)
     d = np.einsum("nij,nhwj->nhwi", cams.c2w[:, :3, :3], d_cam)
     d /= np.linalg.norm(d, axis=-1, keepdims=True)
     o = np.broadcast_to(cams.c2w[:, None, None, :3, 3], d.shape)

@@ -485,7 +485,7 @@ def fit(
     occupancy_config: occupancy.OccupancyConfig = DEFAULT_OCCUPANCY,
     eval_render_config: Optional[render.RenderConfig] = None,
     progress: bool = True,
-    scene: Optional[rays.Scene] = None,
+    scene: Optional[rays.Capture] = None,
 ) -> dict:
     """Fits a field to a scene folder and writes a run folder.
 
