@@ -5,7 +5,9 @@ import / export instant-ngp snapshots.
   nerfrpn nerf render --run RUN_DIR --out view.png [--frame K]
   nerfrpn nerf sample --run RUN_DIR --out FEATURES.npz [--max-res R] [--bbox-from FEATURES.npz]
   nerfrpn nerf import-ngp SNAPSHOT(.msgpack|.ingp) --out FEATURES.npz [--max-res R]
+                          [--transforms CAPTURE/transforms.json]
   nerfrpn nerf export-ngp --run RUN_DIR --out SNAPSHOT(.ingp|.msgpack) [--padding 16|8]
+                          [--transforms-out transforms.json]
 
 Heavy imports (jax, the field code) happen inside the run functions.
 """
@@ -83,17 +85,25 @@ def register(subparsers) -> None:
                      help="world box to sample (metres, scene frame)")
     imp.add_argument("--bbox-max", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"))
     imp.add_argument("--n-dirs", type=int, default=32, help="directions on the sphere (default 32)")
+    imp.add_argument("--transforms", default=None,
+                     help="the capture's transforms.json (or its folder): its instant-ngp frame (scale, "
+                          "offset, aabb_scale, aabb) must match the snapshot's; RGB is averaged over its "
+                          "camera directions and its box (bbox_min/bbox_max or aabb) is the default box")
     imp.set_defaults(func=run_import)
 
     exp = sub.add_parser(
         "export-ngp", help="write a run's field as an instant-ngp snapshot",
         description="Write the field of a run in instant-ngp's snapshot layout (fp16 params, "
-                    ".ingp = gzip, .msgpack = raw).",
+                    ".ingp = gzip, .msgpack = raw; the keys instant-ngp's load_snapshot reads, with the "
+                    "run's training cameras in nerf.dataset).",
     )
     exp.add_argument("--run", required=True, help="run folder")
     exp.add_argument("--out", required=True, help="output .ingp or .msgpack")
     exp.add_argument("--padding", type=int, choices=(16, 8), default=16, help="MLP width padding (default 16)")
     exp.add_argument("--no-density-grid", action="store_true", help="omit the 128^3 density grid")
+    exp.add_argument("--transforms-out", default=None,
+                     help="also write a transforms.json of the run's training frames whose scale / offset / "
+                          "aabb_scale are the field's, so instant-ngp loading it with the snapshot agrees")
     exp.set_defaults(func=run_export)
 
 
@@ -318,12 +328,15 @@ def run_import(args) -> int:
           f"({snap.info['per_level_scale_source']})")
     if (args.bbox_min is None) != (args.bbox_max is None):
         raise ValueError("--bbox-min and --bbox-max go together")
+    capture_box, directions = None, sampler.sphere_directions(args.n_dirs)
+    if args.transforms:
+        capture_box, forward = _check_capture_frame(args.transforms, snap)
+        directions = sampler.view_directions(forward, args.n_dirs)
     if args.bbox_min is not None:
         box = (np.asarray(args.bbox_min), np.asarray(args.bbox_max))
     else:
-        box = occupied_box(snap)
+        box = capture_box if capture_box is not None else occupied_box(snap)
     grid, boxes, categories = _grid_from(args, box)
-    directions = sampler.sphere_directions(args.n_dirs)
     rgbsigma = sampler.sample_grid_chunked(
         snap.params, snap.field_config, grid, directions,
         density_out=args.density_out, delta=args.delta, progress=not args.quiet,
@@ -334,6 +347,36 @@ def run_import(args) -> int:
     path = write_features(args.out, rgbsigma, grid, _density_mode(args), boxes, categories, extra)
     _report_grid(path, rgbsigma, grid, args)
     return 0
+
+
+def _check_capture_frame(path, snap):
+    """(world box or None, (N, 3) camera forward directions) of the capture ``path``, after
+    checking that instant-ngp gives it the snapshot's frame (else a ValueError naming both)."""
+    import numpy as np
+
+    from nerfrpn_jax.nerf import ngp_snapshot, rays
+
+    if os.path.isdir(path):
+        path = os.path.join(path, "transforms.json")
+    meta = rays._load_json(path)
+    capture, _ = ngp_snapshot.ngp_frame_from_transforms(meta, path)
+    frame = snap.field_config.frame
+    ours = (frame.scale, ngp_snapshot.ngp_offset(frame), frame.aabb_scale)
+    theirs = (capture.scale, ngp_snapshot.ngp_offset(capture), capture.aabb_scale)
+    # The snapshot stores the dataset frame as float32.
+    if not np.allclose(np.r_[ours[0], ours[1], ours[2]], np.r_[theirs[0], theirs[1], theirs[2]], rtol=1e-5, atol=1e-6):
+        raise ValueError(
+            f"{path}: instant-ngp places this capture at scale {theirs[0]:.6g}, offset {np.round(theirs[1], 6).tolist()}, "
+            f"aabb_scale {theirs[2]:g}, the snapshot at scale {ours[0]:.6g}, offset {np.round(ours[1], 6).tolist()}, "
+            f"aabb_scale {ours[2]:g}: not the capture it was trained on (or its json was edited)"
+        )
+    poses = np.stack([rays._pose(f, f"frame {i}", path) for i, f in enumerate(meta["frames"])])
+    forward = -poses[:, :3, 2] / np.linalg.norm(poses[:, :3, 2], axis=1, keepdims=True)
+    box = None
+    if any(k in meta for k in ("bbox_min", "bbox_max", "aabb")):
+        lo, hi, _ = rays.scene_box(meta, None, path)  # the cameras are only used without these keys
+        box = (lo, hi)
+    return box, forward
 
 
 def occupied_box(snap):
@@ -361,8 +404,37 @@ def run_export(args) -> int:
 
     run = train.load_run(args.run)
     snap = ngp_snapshot.export_snapshot(
-        args.out, run.params, run.field_config, padding=args.padding, density_grid=not args.no_density_grid
+        args.out, run.params, run.field_config, padding=args.padding, density_grid=not args.no_density_grid,
+        cameras=run.train_cameras, training_step=run.step,
     )
+    frame = run.field_config.frame
     print(f"wrote {args.out}: n_params {snap['snapshot']['n_params']} (padding {args.padding}), "
-          f"scale {run.field_config.frame.scale:.6g}, offset {list(run.field_config.frame.offset)}")
+          f"instant-ngp dataset scale {frame.scale:.6g}, offset {ngp_snapshot.ngp_offset(frame)} "
+          f"(world order), aabb_scale {frame.aabb_scale:g}")
+    if args.transforms_out:
+        with open(os.path.join(args.run, train.CAMERAS_FILE)) as f:
+            data_dir = json.load(f).get("data_dir") or ""
+        write_ngp_transforms(args.transforms_out, run.train_cameras, frame, data_dir)
+        print(f"wrote {args.transforms_out}: {len(run.train_cameras)} frames in the snapshot's frame")
     return 0
+
+
+def write_ngp_transforms(out, cams, frame, data_dir: str) -> None:
+    """A transforms.json of ``cams`` for instant-ngp: per-frame intrinsics and lens keys as
+    instant-ngp reads them (``read_focal_length`` / ``read_lens``), image paths (``data_dir``
+    joined with the camera names) relative to ``out``'s folder, and ``scale`` / ``offset``
+    (world order) / ``aabb_scale`` of the field's ``frame`` (instant-ngp keeps a loaded json's
+    frame over the snapshot's)."""
+    from nerfrpn_jax import files
+    from nerfrpn_jax.nerf import ngp_snapshot
+
+    folder = os.path.dirname(os.path.abspath(out))
+    frames = []
+    for i in range(len(cams)):
+        entry = {"file_path": os.path.relpath(os.path.join(data_dir, cams.names[i]), folder),
+                 "transform_matrix": cams.c2w[i].tolist(), "fl_x": float(cams.fx[i]), "fl_y": float(cams.fy[i]),
+                 "cx": float(cams.cx[i]), "cy": float(cams.cy[i]), "w": cams.width, "h": cams.height}
+        entry.update(ngp_snapshot.lens_json(cams.models[i], cams.distortion[i], f"frame {i}"))
+        frames.append(entry)
+    files.write_json(out, {"scale": frame.scale, "offset": ngp_snapshot.ngp_offset(frame),
+                           "aabb_scale": int(frame.aabb_scale), "frames": frames})

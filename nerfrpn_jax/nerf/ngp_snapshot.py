@@ -511,7 +511,7 @@ def import_snapshot(path: str) -> ImportedSnapshot:
 # ----------------------------------------------------------------------------- writing
 
 
-def _lens_json(model: str, coeffs, where: str) -> dict:
+def lens_json(model: str, coeffs, where: str) -> dict:
     """instant-ngp's lens object (json_binding.h) of one of our lenses."""
     k1, k2, k3, k4, p1, p2 = (float(c) for c in coeffs)
     if model == "OPENCV":
@@ -557,7 +557,7 @@ def dataset_json(config: field_lib.FieldConfig, cameras=None) -> dict:
              "principal_point": [float(cameras.cx[i] / cameras.width), float(cameras.cy[i] / cameras.height)],
              "resolution": [int(cameras.width), int(cameras.height)],
              "rolling_shutter": [0.0, 0.0, 0.0, 0.0],
-             "lens": _lens_json(cameras.models[i], cameras.distortion[i], f"camera {i}")}
+             "lens": lens_json(cameras.models[i], cameras.distortion[i], f"camera {i}")}
             for i in range(len(cameras))
         ]
     return out
