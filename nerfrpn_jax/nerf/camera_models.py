@@ -125,7 +125,7 @@ def undistort(model: str, coeffs: np.ndarray, xy_d: np.ndarray, where: str = "ca
     """
     xy_d = np.asarray(xy_d, np.float64)
     k1, k2, k3, k4, p1, p2 = np.asarray(coeffs, np.float64)
-    if model == PINHOLE:
+    if model == PINHOLE or (model in MODELS and not np.any(coeffs)):  # zero coefficients: a pinhole
         d = np.concatenate([xy_d, np.ones_like(xy_d[..., :1])], -1)
     elif model == OPENCV_FISHEYE:
         theta_d = np.hypot(xy_d[..., 0], xy_d[..., 1])
@@ -134,7 +134,10 @@ def undistort(model: str, coeffs: np.ndarray, xy_d: np.ndarray, where: str = "ca
             t2 = theta * theta
             f = theta * (1 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4)))) - theta_d
             df = 1 + t2 * (3 * k1 + t2 * (5 * k2 + t2 * (7 * k3 + t2 * 9 * k4)))
-            theta = theta - f / np.where(df > 0, df, np.nan)
+            step = f / np.where(df > 0, df, np.nan)
+            theta = theta - step
+            if not np.nanmax(np.abs(step), initial=0.0) > 1e-15:
+                break
         t2 = theta * theta
         dtheta = 1 + t2 * (3 * k1 + t2 * (5 * k2 + t2 * (7 * k3 + t2 * 9 * k4)))
         ok = np.isfinite(theta) & (theta >= 0) & (theta < np.pi) & (dtheta > 0)
@@ -157,7 +160,11 @@ def undistort(model: str, coeffs: np.ndarray, xy_d: np.ndarray, where: str = "ca
             c = radial + 2 * y * y * dradial + 6 * p1 * y + 2 * p2 * x  # d fy / dy
             det = a * c - b * b
             det = np.where(det != 0, det, np.nan)
-            x, y = x - (c * fx - b * fy) / det, y - (a * fy - b * fx) / det
+            step_x, step_y = (c * fx - b * fy) / det, (a * fy - b * fx) / det
+            x, y = x - step_x, y - step_y
+            biggest = max(np.nanmax(np.abs(step_x), initial=0.0), np.nanmax(np.abs(step_y), initial=0.0))
+            if not biggest > 1e-15:
+                break
         r2 = x * x + y * y
         radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
         dradial = k1 + r2 * (2 * k2 + r2 * 3 * k3)

@@ -364,11 +364,13 @@ def _check_capture_frame(path, snap):
     ours = (frame.scale, ngp_snapshot.ngp_offset(frame), frame.aabb_scale)
     theirs = (capture.scale, ngp_snapshot.ngp_offset(capture), capture.aabb_scale)
     # The snapshot stores the dataset frame as float32.
-    if not np.allclose(np.r_[ours[0], ours[1], ours[2]], np.r_[theirs[0], theirs[1], theirs[2]], rtol=1e-5, atol=1e-6):
+    if not np.allclose(np.r_[ours[0], ours[1], ours[2]], np.r_[theirs[0], theirs[1], theirs[2]],
+                       rtol=1e-5, atol=1e-6):
         raise ValueError(
-            f"{path}: instant-ngp places this capture at scale {theirs[0]:.6g}, offset {np.round(theirs[1], 6).tolist()}, "
-            f"aabb_scale {theirs[2]:g}, the snapshot at scale {ours[0]:.6g}, offset {np.round(ours[1], 6).tolist()}, "
-            f"aabb_scale {ours[2]:g}: not the capture it was trained on (or its json was edited)"
+            f"{path}: instant-ngp places this capture at scale {theirs[0]:.6g}, offset "
+            f"{np.round(theirs[1], 6).tolist()}, aabb_scale {theirs[2]:g}, the snapshot at scale "
+            f"{ours[0]:.6g}, offset {np.round(ours[1], 6).tolist()}, aabb_scale {ours[2]:g}: not the "
+            "capture it was trained on (or its json was edited)"
         )
     poses = np.stack([rays._pose(f, f"frame {i}", path) for i, f in enumerate(meta["frames"])])
     forward = -poses[:, :3, 2] / np.linalg.norm(poses[:, :3, 2], axis=1, keepdims=True)
@@ -432,8 +434,9 @@ def write_ngp_transforms(out, cams, frame, data_dir: str) -> None:
     frames = []
     for i in range(len(cams)):
         entry = {"file_path": os.path.relpath(os.path.join(data_dir, cams.names[i]), folder),
-                 "transform_matrix": cams.c2w[i].tolist(), "fl_x": float(cams.fx[i]), "fl_y": float(cams.fy[i]),
-                 "cx": float(cams.cx[i]), "cy": float(cams.cy[i]), "w": cams.width, "h": cams.height}
+                 "transform_matrix": cams.c2w[i].tolist(), "fl_x": float(cams.fx[i]),
+                 "fl_y": float(cams.fy[i]), "cx": float(cams.cx[i]), "cy": float(cams.cy[i]),
+                 "w": cams.width, "h": cams.height}
         entry.update(ngp_snapshot.lens_json(cams.models[i], cams.distortion[i], f"frame {i}"))
         frames.append(entry)
     files.write_json(out, {"scale": frame.scale, "offset": ngp_snapshot.ngp_offset(frame),

@@ -270,7 +270,9 @@ def check_aabb_scale(aabb_scale: float, where: str) -> None:
         raise SnapshotError(f"{where}: aabb_scale {aabb_scale} is not a power of two in 1..{MAX_AABB_SCALE}")
 
 
-def ngp_frame_from_transforms(meta: dict, path: str = "transforms.json") -> tuple[field_lib.FieldFrame, tuple]:
+def ngp_frame_from_transforms(
+    meta: dict, path: str = "transforms.json"
+) -> tuple[field_lib.FieldFrame, tuple]:
     """The frame instant-ngp gives a capture (rule 3 of the module docstring).
 
     Returns:
@@ -392,7 +394,8 @@ def _activation(snap: dict) -> str:
     if value is None:
         value = _get(snap, "nerf.rgb_activation", "", None, required=False)
     if value is None:  # instant-ngp: logistic unless the dataset is HDR (load_nerf_post)
-        return "exp" if bool(_get(snap, "snapshot.nerf.dataset.is_hdr", "", False, required=False)) else "sigmoid"
+        hdr = bool(_get(snap, "snapshot.nerf.dataset.is_hdr", "", False, required=False))
+        return "exp" if hdr else "sigmoid"
     if isinstance(value, int):
         value = _ACTIVATION_ENUM.get(value, str(value))
     value = {"logistic": "sigmoid", "exponential": "exp"}.get(str(value).lower(), str(value).lower())
@@ -454,7 +457,9 @@ def import_snapshot(path: str) -> ImportedSnapshot:
     if degree != SH_DEGREE:
         raise SnapshotError(f"{path}: direction encoding SH degree {degree}; expected {SH_DEGREE}")
     if bool(_get(snap, "snapshot.nerf.dataset.from_mitsuba", path, False, required=False)):
-        raise SnapshotError(f"{path}: snapshot.nerf.dataset.from_mitsuba frames (no axis cycle) are not supported")
+        raise SnapshotError(
+            f"{path}: snapshot.nerf.dataset.from_mitsuba frames (no axis cycle) are not supported"
+        )
     scale = float(_get(snap, "snapshot.nerf.dataset.scale", path, NERF_SCALE, required=False))
     offset = _get(snap, "snapshot.nerf.dataset.offset", path, list(NERF_OFFSET), required=False)
     config = field_lib.FieldConfig(

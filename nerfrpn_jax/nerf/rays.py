@@ -450,9 +450,13 @@ def read_applied_transform(meta: dict, json_path: str) -> Optional[np.ndarray]:
     except (TypeError, ValueError):
         raise ValueError(f"{json_path}: applied_transform is not a numeric matrix") from None
     if m.shape not in ((3, 4), (4, 4)) or not np.isfinite(m).all():
-        raise ValueError(f"{json_path}: applied_transform must be a finite 3x4 or 4x4 matrix, found shape {m.shape}")
+        raise ValueError(
+            f"{json_path}: applied_transform must be a finite 3x4 or 4x4 matrix, found shape {m.shape}"
+        )
     if m.shape == (4, 4) and not np.allclose(m[3], [0, 0, 0, 1]):
-        raise ValueError(f"{json_path}: applied_transform last row must be (0, 0, 0, 1), found {m[3].tolist()}")
+        raise ValueError(
+            f"{json_path}: applied_transform last row must be (0, 0, 0, 1), found {m[3].tolist()}"
+        )
     r = m[:3, :3]
     if not (np.allclose(r @ r.T, np.eye(3), atol=1e-4) and np.linalg.det(r) > 0):
         raise ValueError(f"{json_path}: applied_transform rotation is not a rotation (R R^T = I, det +1)")

@@ -27,7 +27,8 @@ def test_opencv_ray_by_hand():
     # y_d = -0.202431 + p1 (r^2 + 2 y^2) (0.00021) + 2 p2 x y (0.00024) = -0.201981.
     # With fx = 100, fy = 110 the centre of pixel (row 7, column 5) = (5.5, 7.5) is that point
     # when cx = 5.5 - 30.29065 and cy = 7.5 + 22.21791.
-    cams = _camera("OPENCV", [0.1, -0.05, 0, 0, 0.001, -0.002], 100.0, 110.0, 5.5 - 30.29065, 7.5 + 22.21791, 12, 10)
+    cams = _camera("OPENCV", [0.1, -0.05, 0, 0, 0.001, -0.002], 100.0, 110.0,
+                   5.5 - 30.29065, 7.5 + 22.21791, 12, 10)
     _, d = rays.camera_rays(cams, 0)
     want = np.array([0.3, 0.2, -1.0])  # OpenGL camera axes (y up, looking along -z)
     np.testing.assert_allclose(d[7, 5], want / np.linalg.norm(want), atol=1e-6)
@@ -197,7 +198,8 @@ def test_distorted_capture_rays_reproduce_its_images(tmp_path):
     big = size * ss * 2  # wide enough to cover the distorted view
     rgb, _ = render_view(mesh, colours, c2w, big, big, fx * ss)
     uu, vv = np.meshgrid(np.arange(big) + 0.5, np.arange(big) + 0.5)
-    d_cv = np.stack([(uu - big / 2) / (fx * ss), (vv - big / 2) / (fx * ss), np.ones_like(uu)], -1).reshape(-1, 3)
+    d_cv = np.stack([(uu - big / 2) / (fx * ss), (vv - big / 2) / (fx * ss), np.ones_like(uu)], -1)
+    d_cv = d_cv.reshape(-1, 3)
     xd, yd = _forward_opencv(d_cv, k1, k2, 0.0, p1, p2)
     u, v = fx * xd + size / 2, fx * yd + size / 2
     col, row = np.floor(u).astype(int), np.floor(v).astype(int)
@@ -231,3 +233,10 @@ def test_distorted_capture_rays_reproduce_its_images(tmp_path):
     wrong = wrong_pixels({k: v for k, v in meta.items() if k not in ("camera_model", "k1", "k2", "p1", "p2")})
     # Measured: 0.4% of pixels (edges the nearest sample misses by < 0.15 px) vs 2.8%.
     assert right < 0.01 and wrong > 5 * right
+
+
+def test_cameras_of_runs_written_before_lenses_read_as_pinholes():
+    old = {"c2w": [np.eye(4).tolist()], "fx": [20.0], "fy": [20.0], "cx": [8.0], "cy": [8.0],
+           "width": 16, "height": 16, "names": ["a"]}
+    cams = rays.Cameras.from_dict(old)
+    assert cams.models == ["PINHOLE"] and not cams.distortion.any()

@@ -17,7 +17,8 @@ AABB = [[-2.0, -1.0, 0.0], [2.0, 3.0, 1.0]]  # instant-ngp: scale 1/4, world off
 def _capture_json(tmp_path, **keys):
     c2w = np.eye(4)
     c2w[:3, 3] = [0.0, 1.0, 2.0]
-    meta = {"fl_x": 20.0, "w": 16, "h": 16, "frames": [{"file_path": "images/a", "transform_matrix": c2w.tolist()}]}
+    meta = {"fl_x": 20.0, "w": 16, "h": 16,
+            "frames": [{"file_path": "images/a", "transform_matrix": c2w.tolist()}]}
     meta.update(keys)
     path = tmp_path / "transforms.json"
     path.write_text(json.dumps(meta))
@@ -47,7 +48,8 @@ def test_transforms_for_instant_ngp_follow_its_reading_rules(tmp_path):
     c2w = np.tile(np.eye(4), (2, 1, 1))
     c2w[1, :3, 3] = [1.0, 2.0, 3.0]
     cams = rays.Cameras(c2w, np.array([20.0, 21.0]), np.array([20.5, 21.5]), np.array([8.0, 8.1]),
-                        np.array([7.9, 8.0]), 16, 16, ["images/a", "images/b.png"], ["OPENCV", "OPENCV_FISHEYE"],
+                        np.array([7.9, 8.0]), 16, 16, ["images/a", "images/b.png"],
+                        ["OPENCV", "OPENCV_FISHEYE"],
                         np.array([[0.1, -0.02, 0, 0, 0.001, 0.002], [0.05, -0.01, 0.002, -0.0003, 0, 0]]))
     out = tmp_path / "ngp" / "transforms.json"
     out.parent.mkdir()

@@ -60,7 +60,9 @@ def _analytic_tables(levels, n_features):
 def _morton(x, y, z):
     code = 0
     for bit in range(7):
-        code |= ((x >> bit) & 1) << (3 * bit) | ((y >> bit) & 1) << (3 * bit + 1) | ((z >> bit) & 1) << (3 * bit + 2)
+        code |= ((x >> bit) & 1) << (3 * bit)
+        code |= ((y >> bit) & 1) << (3 * bit + 1)
+        code |= ((z >> bit) & 1) << (3 * bit + 2)
     return code
 
 
@@ -79,7 +81,8 @@ def _snapshot(*, n_levels=4, n_features=2, log2_t=10, base=8, padding=16, params
     w1 = np.zeros((d_out, WIDTH))
     w1[0, 0] = 1.0
     c_in = _next_multiple(d_out + 16, padding)
-    colour = [np.zeros((WIDTH, c_in)), np.zeros((WIDTH, WIDTH)), np.zeros((_next_multiple(3, padding), WIDTH))]
+    colour = [np.zeros((WIDTH, c_in)), np.zeros((WIDTH, WIDTH)),
+              np.zeros((_next_multiple(3, padding), WIDTH))]
     table = _analytic_tables(levels, n_features)
     flat = np.concatenate([w0.ravel(), w1.ravel()] + [c.ravel() for c in colour] + [table.ravel()])
     dtype = {"__half": "<f2", "float": "<f4"}[params_type]
@@ -171,7 +174,8 @@ def test_analytic_density_under_scales_offsets_aabb_scales(tmp_path, scale, offs
     # Inside the cube, away from the upper face (whose last cell reaches past the dense table).
     u = rng.uniform(0.02, 0.9, size=(400, 3))
     p = _world(u, scale, offset, aabb_scale)
-    np.testing.assert_allclose(_unit(p, scale, offset, aabb_scale), u, atol=1e-12)  # the formula's own inverse
+    # The formula's own inverse.
+    np.testing.assert_allclose(_unit(p, scale, offset, aabb_scale), u, atol=1e-12)
     sigma, _ = _sigma_rgb(imported, p)
     # fp16 table values (|value| <= 6): log density within ~5e-3; float32 world points at
     # aabb_scale 128 add ~1e-5.
@@ -227,7 +231,8 @@ def test_snapshot_formats(tmp_path, case):
     imported = ngp_snapshot.import_snapshot(_write(tmp_path / "s.snap", snap, framing))
     assert imported.padding == case["padding"]
     g = imported.field_config.grid
-    assert (g.n_levels, g.n_features, g.log2_table_size) == (case["n_levels"], case["n_features"], case["log2_t"])
+    assert (g.n_levels, g.n_features, g.log2_table_size) == (
+        case["n_levels"], case["n_features"], case["log2_t"])
     u = rng.uniform(0.02, 0.9, size=(300, 3))
     sigma, rgb = _sigma_rgb(imported, _world(u, 0.33, (0.5, 0.5, 0.5), aabb_scale))
     atol = 1e-2 if case["params_type"] == "__half" else 1e-4
@@ -236,7 +241,8 @@ def test_snapshot_formats(tmp_path, case):
     if grid:
         assert imported.density_grid.shape == (n_cascades, 128, 128, 128)
         got = imported.density_grid[:, cells[:, 0], cells[:, 1], cells[:, 2]]
-        np.testing.assert_array_equal(got, grid_values[:, cells[:, 0], cells[:, 1], cells[:, 2]].astype(np.float32))
+        want = grid_values[:, cells[:, 0], cells[:, 1], cells[:, 2]].astype(np.float32)
+        np.testing.assert_array_equal(got, want)
     else:
         assert imported.density_grid is None
 
@@ -306,7 +312,8 @@ def test_exporter_writes_instant_ngp_frame_and_load_snapshot_keys(tmp_path):
     # Keys instant-ngp's load_snapshot reads (testbed.cu) and from_json(NerfDataset) needs.
     assert s["version"] >= 1 and s["mode"] == "nerf" and s["density_grid_size"] == 128
     assert s["density_grid_binary"] == b"" and isinstance(s["training_step"], int)
-    assert set(s["nerf"]["rgb"]) == {"rays_per_batch", "measured_batch_size", "measured_batch_size_before_compaction"}
+    assert set(s["nerf"]["rgb"]) == {
+        "rays_per_batch", "measured_batch_size", "measured_batch_size_before_compaction"}
     ds = s["nerf"]["dataset"]
     for key in ("n_images", "xforms", "render_aabb", "up", "offset", "envmap_resolution", "scale",
                 "aabb_scale", "from_mitsuba"):
