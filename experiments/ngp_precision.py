@@ -18,6 +18,8 @@ per side, so at aabb_scale 128 a float32 position there carries ~1/64 cell of ro
 
 "rough" tables are i.i.d. N(0, 0.1^2) per entry (every vertex independent: the worst case);
 "smooth" ones hold a smooth function of the vertex position (a trained field is in between).
+The difference is linear in how fast log density changes per cell, so it is also given relative
+to the spread (standard deviation) of log density over the same points ("rel").
 """
 
 from __future__ import annotations
@@ -114,7 +116,7 @@ def main(argv=None) -> int:
     geometry = jax.jit(lambda p, c, x: field_lib.geometry(p, c, x)[1][..., 0], static_argnums=1)
     rows = []
     print(f"{'aabb_scale':>10} {'table':>7} {'region':>7} {'max |dlog sigma|':>17} {'mean':>10} {'p99':>10}"
-          f" {'finest cells':>13}")
+          f" {'rel max':>9} {'finest cells':>13}")
     for a in AABB_SCALES:
         for roughness in ("rough", "smooth"):
             config, params = make_field(a, roughness, args.seed)
@@ -130,10 +132,11 @@ def main(argv=None) -> int:
                 row = {"aabb_scale": a, "table": roughness, "region": region, "max_abs": float(err.max()),
                        "mean_abs": float(err.mean()), "p99_abs": float(np.quantile(err, 0.99)),
                        "finest_cells_per_side": float(config.grid.level_scales()[-1]),
-                       "log_density_std": float(ref.std())}
+                       "log_density_std": float(ref.std()), "relative_max": float(err.max() / ref.std())}
                 rows.append(row)
                 print(f"{a:>10} {roughness:>7} {region:>7} {row['max_abs']:>17.3e} {row['mean_abs']:>10.3e}"
-                      f" {row['p99_abs']:>10.3e} {row['finest_cells_per_side']:>13.0f}")
+                      f" {row['p99_abs']:>10.3e} {row['relative_max']:>9.2e}"
+                      f" {row['finest_cells_per_side']:>13.0f}")
     files.write_json(args.out, {"points": args.points, "seed": args.seed, "scale": SCALE, "offset": OFFSET,
                                 "rows": rows, "note": __doc__.split("\n\n")[2]})
     print(f"wrote {args.out}")

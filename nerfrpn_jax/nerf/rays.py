@@ -121,7 +121,7 @@ class Cameras:
             np.asarray(d["c2w"], np.float64), np.asarray(d["fx"], np.float64),
             np.asarray(d["fy"], np.float64), np.asarray(d["cx"], np.float64),
             np.asarray(d["cy"], np.float64), int(d["width"]), int(d["height"]), list(d["names"]),
-            d.get("models"), None if d.get("distortion") is None else np.asarray(d["distortion"], np.float64),
+            d.get("models"), d.get("distortion"),
         )
 
 
