@@ -16,7 +16,8 @@
    pinhole reader would make: silently wrong). Held-out PSNR of each, each rendered through
    the cameras it was fitted with.
 
-Writes a table to stdout and the JSON to --out.
+Writes a table to stdout and the JSON to --out. A fit already finished in --work with the same
+number of steps is reused (the fits take ~20 min each on a loaded 2-core machine).
 """
 
 from __future__ import annotations
@@ -26,7 +27,6 @@ import json
 import os
 import sys
 import tempfile
-import time
 
 import numpy as np
 
@@ -86,15 +86,18 @@ def make_distorted(src: str, dst: str) -> dict:
 
 
 def fit(scene_dir: str, run_dir: str, steps: int, seed: int) -> dict:
+    """Fits (or, with --work, reuses a finished fit of the same steps in ``run_dir``)."""
     from nerfrpn_jax import cli
 
-    start = time.perf_counter()
-    cli.main(["nerf", "fit", "--data", scene_dir, "--out", run_dir, "--steps", str(steps),
-              "--seed", str(seed), "--quiet"])
-    with open(os.path.join(run_dir, "metrics.json")) as f:
+    metrics_path = os.path.join(run_dir, "metrics.json")
+    done = os.path.isfile(metrics_path) and json.load(open(metrics_path)).get("steps") == steps
+    if not done:
+        cli.main(["nerf", "fit", "--data", scene_dir, "--out", run_dir, "--steps", str(steps),
+                  "--seed", str(seed), "--quiet"])
+    with open(metrics_path) as f:
         metrics = json.load(f)
     return {"psnr_test_db": metrics["psnr_test"], "psnr_test_views": metrics["psnr_test_views"],
-            "wall_seconds": time.perf_counter() - start}
+            "train_seconds": metrics["train_seconds"], "reused": done}
 
 
 def main(argv=None) -> int:
@@ -129,9 +132,9 @@ def main(argv=None) -> int:
     results = {}
     for name, scene_dir in (("with_lens", distorted_dir), ("read_as_pinhole", naive_dir)):
         results[name] = fit(scene_dir, os.path.join(work, "run_" + name), args.steps, args.seed)
-    print(f"{'capture read':>18} {'held-out PSNR (dB)':>19} {'fit seconds':>12}")
+    print(f"{'capture read':>18} {'held-out PSNR (dB)':>19} {'train seconds':>14}")
     for name, r in results.items():
-        print(f"{name:>18} {r['psnr_test_db']:>19.2f} {r['wall_seconds']:>12.0f}")
+        print(f"{name:>18} {r['psnr_test_db']:>19.2f} {r['train_seconds']:>14.0f}")
     files.write_json(args.out, {
         "seed": args.seed, "steps": args.steps, "image_size": SIZE,
         "lens": {"camera_model": "OPENCV", **LENS},
