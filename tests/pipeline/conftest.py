@@ -20,9 +20,12 @@ BBOX_MAX = (2.0, 1.5, 1.0)
 
 
 def tiny_detector_config(max_res: int = TRAINED_MAX_RES):
-    from nerfrpn_jax.train.presets import cpu_config
+    from pathlib import Path
 
-    c = cpu_config("fcos", "vgg19")
+    from nerfrpn_jax.train.cli import resolve_config
+
+    c = resolve_config(str(Path(__file__).resolve().parents[2] / "configs" / "synth_fcos_tiny.py"), [])
+    c.unlock()
     c.model.fpn_channels = 16
     c.model.head_convs = 1
     c.model.lowering = "lax"  # compiles fastest at this size

@@ -19,7 +19,8 @@ from nerfrpn_jax.data.synth.mesh import RoomMesh
 from nerfrpn_jax.data.synth.scene import generate_scene
 from nerfrpn_jax.data.synth.transforms import ViewConfig, write_nerf_scene
 from nerfrpn_jax.nerf import edit as nerf_edit
-from nerfrpn_jax.nerf import ngp_snapshot, rays, train
+from nerfrpn_jax.nerf import ngp_snapshot, rays, run_folder
+from nerfrpn_jax.nerf.fit_config import DEFAULT_OCCUPANCY, TrainConfig
 from nerfrpn_jax.pipeline import edit
 from oracle_field import oracle_field
 
@@ -42,9 +43,9 @@ def room(tmp_path_factory):
     cameras = rays.read_scene(str(capture), holdout_every=0).all_cameras
     params, field_config = oracle_field(scene.rgbsigma, scene.frame)
     lo, hi = scene.frame.bbox_min, scene.frame.bbox_max
-    train_config = train.TrainConfig(background=(0.0, 0.0, 0.0))
+    train_config = TrainConfig(background=(0.0, 0.0, 0.0))
     config = edit.fresh_run_config(field_config, lo, hi, source="oracle grid", train_config=train_config)
-    grid = edit.field_occupancy(params, field_config, train.DEFAULT_OCCUPANCY, lo, hi)
+    grid = edit.field_occupancy(params, field_config, DEFAULT_OCCUPANCY, lo, hi)
     run = edit.write_run(tmp / "run", config, edit.cameras_record(cameras, str(capture)), params, grid, 0,
                          train_config)
     save_proposals(tmp / "labels", Proposals(scene.boxes_voxel, np.ones(len(scene.boxes_voxel)), scene.frame,
@@ -60,7 +61,7 @@ def room(tmp_path_factory):
 
 def test_edit_writes_a_run_folder_a_snapshot_and_a_picture(room):
     scene, out, target = room["scene"], room["out"], room["target"]
-    edited = train.load_run(str(out))
+    edited = run_folder.load_run(str(out))
     expected = nerf_edit.enlarge(scene.boxes_world[[target]], MARGIN)
     np.testing.assert_allclose(np.asarray(edited.field_config.removed_boxes), expected, atol=1e-5)
     record = json.loads((out / edit.EDIT_FILE).read_text())
@@ -92,7 +93,7 @@ def _mesh_without(scene, owner):
 
 def test_removed_object_reveals_what_lies_behind_it_and_nothing_else_changes(room):
     scene, target = room["scene"], room["target"]
-    before_run, after_run = train.load_run(str(room["run"])), train.load_run(str(room["out"]))
+    before_run, after_run = run_folder.load_run(str(room["run"])), run_folder.load_run(str(room["out"]))
     cameras = before_run.test_cameras if len(before_run.test_cameras) else before_run.train_cameras
 
     def render(r):
@@ -147,7 +148,7 @@ def test_detecting_on_the_edited_field_no_longer_proposes_the_object(room):
     model = load_model()
     best = []
     for run_dir in (room["run"], room["out"]):
-        run = train.load_run(str(run_dir))
+        run = run_folder.load_run(str(run_dir))
         plan = graph.make_plan(run.field_config, scene.frame, sampler.sphere_directions(4),
                                trained_max_res=model.trained_max_res,
                                pad_multiple=max(model.detector.strides))
@@ -193,7 +194,7 @@ def test_edit_an_instant_ngp_snapshot(tmp_path):
     out = tmp_path / "edited"
     assert main(["edit", "--ngp", str(snapshot), "--proposals", str(tmp_path / "det" / "proposals.json"),
                  "--score-above", "0.5", "--out", str(out), "--views", "1", "--no-snapshot"]) == 0
-    run = train.load_run(str(out))
+    run = run_folder.load_run(str(out))
     np.testing.assert_allclose(run.field_config.removed_boxes[0],
                                [1.0, 0.75, 0.5, 0.6 + 2 * edit.DEFAULT_MARGIN, 0.4 + 2 * edit.DEFAULT_MARGIN,
                                 0.4 + 2 * edit.DEFAULT_MARGIN, 0.3], atol=1e-5)
