@@ -17,6 +17,11 @@ For every location of every level (`fcos_head.level_locations`, voxels) and ever
 Centerness target: ``sqrt(prod over x, y, z of min(d0, d1) / max(d0, d1))`` of the assigned
 distances (0 at non-positive locations).
 
+Yaw from the axes: ``yaw_from_axis`` is the assigned GT's (snapped) yaw distance from the nearest
+axis direction, radians in [0, pi/4] (0 at non-positive locations); the loss uses it to tell
+rotated targets, whose offsets lie inside the offset range, from the near-axis ones at its
+corners (`losses.fcos_loss`, ``offset_weight``).
+
 Outputs are flattened over levels in order, each level in C order over (W_l, L_l, H_l), the
 same order as `fcos_head.flatten_outputs` gives the head outputs.
 """
@@ -79,7 +84,8 @@ def assign_locations(locations, strides, size_ranges, location_valid, gt_boxes, 
     Returns:
       dict: ``labels`` (N,) bool positives; ``box`` (N, 8) regression targets (distances in
       strides, alpha, beta; zeros where not positive); ``centerness`` (N,); ``matched`` (N,)
-      int32 assigned GT index (0 where not positive).
+      int32 assigned GT index (0 where not positive); ``yaw_from_axis`` (N,) radians in
+      [0, pi/4], the assigned GT's yaw distance from the nearest axis (0 where not positive).
     """
     gt_boxes, gt_mask = ensure_gt_rows(jnp.asarray(gt_boxes, jnp.float32), jnp.asarray(gt_mask, bool))
     hull, offsets = box_coder.boxes_to_midpoint(gt_boxes, snap_tol)  # (M, 6), (M, 2)
@@ -103,11 +109,15 @@ def assign_locations(locations, strides, size_ranges, location_valid, gt_boxes, 
     assigned = jnp.take_along_axis(dist, matched[:, None, None], axis=1)[:, 0]  # (N, 6)
     box = jnp.concatenate([assigned / strides[:, None], offsets[matched]], axis=-1)
     box = jnp.where(labels[:, None], box, 0.0)
+    quarter = math.pi / 2
+    theta = box_coder.snap_yaw(gt_boxes[:, 6], snap_tol)
+    yaw_from_axis = jnp.abs(jnp.mod(theta + quarter / 2, quarter) - quarter / 2)  # (M,)
     return {
         "labels": labels,
         "box": box,
         "centerness": jnp.where(labels, centerness_target(assigned), 0.0),
         "matched": jnp.where(labels, matched, 0),
+        "yaw_from_axis": jnp.where(labels, yaw_from_axis[matched], 0.0),
     }
 
 

@@ -6,10 +6,14 @@ over sampled positives and divides by the number of sampled anchors (torchvision
 normalisation), with either smooth L1 (beta 1/9) on the 8 deltas or an IoU-type loss on the
 decoded boxes (``reg_loss`` in ``"smooth_l1", "iou", "linear_iou", "giou", "diou"``).
 
-FCOS RPN (`fcos_loss`): ``L = L_cls + reg_weight * L_reg + L_ctr`` (reg_weight 1.0). ``L_cls``:
-sigmoid focal loss (alpha 0.25, gamma 2) summed over valid locations / max(num_pos, 1);
-``L_reg``: IoU-type loss on boxes decoded from the 8 outputs, weighted by the centerness target
-and divided by its sum; ``L_ctr``: centerness BCE summed over positives / max(num_pos, 1).
+FCOS RPN (`fcos_loss`): ``L = L_cls + reg_weight * L_reg + L_ctr + offset_weight * L_off``
+(reg_weight 1.0, offset_weight 0 in the paper). ``L_cls``: sigmoid focal loss (alpha 0.25,
+gamma 2) summed over valid locations / max(num_pos, 1); ``L_reg``: IoU-type loss on boxes
+decoded from the 8 outputs, weighted by the centerness target and divided by its sum; ``L_ctr``:
+centerness BCE summed over positives / max(num_pos, 1); ``L_off``: smooth L1 (beta 1/9) of the
+raw midpoint offsets against their targets, summed over the two, at the positives whose GT is
+rotated (yaw more than ``offset_min_yaw`` from every axis), weighted and normalised as
+``L_reg``.
 Counts are taken over the whole batch, as the reference concatenates its images. As in the
 reference, the FCOS boxes are decoded about the origin in units of the level stride (both
 prediction and target), so the ``+1`` smoothing of the IoU loss acts on stride-unit volumes.
@@ -23,6 +27,17 @@ the forward pass, the identity in the backward pass (straight-through), plus the
 ``sum(relu(|offset| - 0.5))`` added to each positive's regression term, which pulls raw outputs
 back into the range.
 
+Why ``L_off``. The IoU loss alone does not teach the yaw. For a fixed hull the boxes that touch
+all four hull edges form a loop (yaw modulo pi/2), which the offsets cut open at the axis-aligned
+box: it is both corners (0.5, -0.5) and (-0.5, 0.5) of the range, and a near-axis yaw of either
+sign sits next to one of them. Each corner is a basin of the IoU loss: descending from the
+"wrong" corner ends at a local minimum 18-36 degrees off the target's yaw
+(experiments/diagnose_yaw.py), and the first shipped model's offsets sat next to (-0.5, 0.5) at
+every positive while 74 % of the rotated targets lie on the other side. ``L_off`` is convex in
+the offsets, so it pulls across. Near-axis targets are left out of it on purpose: their offsets
+flip between the corners with the sign of a small tilt, and regressing them would average the two
+corners into a 45-degree box; the IoU loss treats both corners alike, so it handles them.
+
 IoU-type losses: ``"iou"`` = ``-log((I + 1) / (U + 1))`` (UnitBox with the reference's +1),
 ``"linear_iou"`` = ``1 - IoU``, ``"giou"`` = ``1 - GIoU``, ``"diou"`` = ``1 - DIoU``, all on
 rotated 3D boxes (`nerfrpn_jax.boxes`). Terms at masked-out entries are computed on harmless
@@ -30,6 +45,8 @@ stand-in boxes so that every loss and gradient is finite, including with no GT b
 """
 
 from __future__ import annotations
+
+import math
 
 import jax
 import jax.numpy as jnp
@@ -39,6 +56,8 @@ from nerfrpn_jax.boxes import rotated_diou_3d, rotated_giou_3d, rotated_overlap_
 from nerfrpn_jax.models import box_coder, fcos_head
 
 IOU_LOSSES = ("iou", "linear_iou", "giou", "diou")
+# ``offset_min_yaw`` default: 5 degrees, above the generator's wall-aligned tilts (<= 2.9 deg).
+DEFAULT_OFFSET_MIN_YAW = math.radians(5.0)
 ANCHOR_REG_LOSSES = ("smooth_l1",) + IOU_LOSSES
 
 
@@ -129,7 +148,8 @@ _UNIT_BOX = np.array([0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5, -0.5], np.float32)
 
 def fcos_loss(cls_logits, box, centerness_logits, location_valid, targets, *,
               reg_loss: str = "iou", reg_weight: float = 1.0, focal_alpha: float = 0.25,
-              focal_gamma: float = 2.0):
+              focal_gamma: float = 2.0, offset_weight: float = 0.0,
+              offset_min_yaw: float = DEFAULT_OFFSET_MIN_YAW, offset_beta: float = 1.0 / 9.0):
     """The FCOS RPN objective.
 
     Args:
@@ -137,9 +157,13 @@ def fcos_loss(cls_logits, box, centerness_logits, location_valid, targets, *,
       location_valid: (B, N) bool, False on padding voxels (excluded from every term).
       targets: `fcos_targets.fcos_targets` output.
       reg_loss: one of `IOU_LOSSES`.
+      offset_weight: weight of ``L_off`` (module doc); 0 is the paper's loss.
+      offset_min_yaw: radians; ``L_off`` covers the positives whose GT yaw is farther than
+        this from every axis (``targets["yaw_from_axis"]``).
+      offset_beta: smooth-L1 beta of ``L_off`` (offset units).
 
     Returns:
-      (total, {"cls": L_cls, "box": L_reg, "centerness": L_ctr}) scalars.
+      (total, {"cls": L_cls, "box": L_reg, "centerness": L_ctr, "offset": L_off}) scalars.
     """
     if reg_loss not in IOU_LOSSES:
         raise ValueError(f"fcos_loss: reg_loss must be one of {IOU_LOSSES}, found {reg_loss!r}")
@@ -155,6 +179,11 @@ def fcos_loss(cls_logits, box, centerness_logits, location_valid, targets, *,
     per_loc = box_iou_loss(fcos_head.decode_boxes(pred_box, origin, 1.0),
                            fcos_head.decode_boxes(target_box, origin, 1.0), reg_loss) + excess
     reg = _safe_div(jnp.sum(ctr_target * per_loc), jnp.sum(ctr_target))
+    rotated = pos & (targets["yaw_from_axis"] > offset_min_yaw)
+    off_diff = jnp.where(rotated[..., None], box[..., 6:] - targets["box"][..., 6:], 0.0)
+    per_loc_off = jnp.sum(smooth_l1(off_diff, offset_beta), axis=-1)
+    off = _safe_div(jnp.sum(jnp.where(rotated, ctr_target * per_loc_off, 0.0)), jnp.sum(ctr_target))
     ctr_bce = sigmoid_bce(centerness_logits, ctr_target)
     ctr = jnp.sum(jnp.where(pos, ctr_bce, 0.0)) / num_pos
-    return cls + reg_weight * reg + ctr, {"cls": cls, "box": reg, "centerness": ctr}
+    total = cls + reg_weight * reg + ctr + offset_weight * off
+    return total, {"cls": cls, "box": reg, "centerness": ctr, "offset": off}

@@ -275,3 +275,99 @@ def test_fcos_loss_rejects_unknown_kind():
         losses.fcos_loss(jnp.zeros((1, 2)), jnp.zeros((1, 2, 8)), jnp.zeros((1, 2)), jnp.ones((1, 2), bool),
                          {"labels": jnp.zeros((1, 2), bool)}, reg_loss="smooth_l1")
 
+
+
+# ----------------------------------------------------------------------------------------
+# Yaw gradients (issue 14): one location at the GT centre, stride 1, the prediction carrying the
+# GT's hull and chosen midpoint offsets.
+
+_CORNERS = {"corner (0.5, -0.5)": (0.5, -0.5), "corner (-0.5, 0.5)": (-0.5, 0.5)}
+
+
+def _one_location(gt_box):
+    gt = jnp.asarray([gt_box], jnp.float32)
+    t = ft.assign_locations(gt[:, :3], jnp.ones(1), jnp.asarray([[-1.0, math.inf]]), jnp.ones(1, bool),
+                            gt, jnp.ones(1, bool))
+    assert bool(t["labels"][0])
+    return {k: v[None] for k, v in t.items()}  # batch of 1
+
+
+def _offset_loss(offsets, targets, offset_weight):
+    box = targets["box"].at[..., 6:].set(offsets)
+    return losses.fcos_loss(jnp.zeros((1, 1)), box, jnp.zeros((1, 1)), jnp.ones((1, 1), bool), targets,
+                            offset_weight=offset_weight)[0]
+
+
+_offset_vg = jax.jit(jax.value_and_grad(_offset_loss))
+
+
+def _decoded_yaw_error_deg(offsets, targets, gt_box):
+    box = targets["box"][0, 0].at[6:].set(jnp.clip(offsets, -0.5, 0.5))
+    theta = float(fcos_head.decode_boxes(box, jnp.asarray(gt_box[:3]), 1.0)[6])
+    quarter = math.pi / 2
+    return math.degrees(abs((theta - gt_box[6] + quarter / 2) % quarter - quarter / 2))
+
+
+def _descend(start, targets, offset_weight, steps=300, lr=0.01):
+    offsets = jnp.asarray(start, jnp.float32)
+    for _ in range(steps):
+        offsets = offsets - lr * _offset_vg(offsets, targets, offset_weight)[1]
+    return offsets
+
+
+def _check_gradient(offsets, targets, offset_weight):
+    """Non-zero, finite, and the loss falls along -grad at the rate the gradient says."""
+    offsets = jnp.asarray(offsets, jnp.float32)
+    value, grad = _offset_vg(offsets, targets, offset_weight)
+    grad = np.asarray(grad, np.float64)
+    norm = np.linalg.norm(grad)
+    assert np.all(np.isfinite(grad)) and norm > 0.05, grad
+    h = 1e-3
+    moved = float(_offset_vg(offsets - h * jnp.asarray(grad / norm, jnp.float32), targets, offset_weight)[0])
+    assert (moved - float(value)) / h == pytest.approx(-norm, rel=0.1)
+
+
+@pytest.mark.parametrize("yaw_deg", [30.0, -25.0])
+@pytest.mark.parametrize("corner", list(_CORNERS))
+def test_yaw_gradient_at_an_axis_aligned_prediction_of_a_rotated_target(yaw_deg, corner):
+    gt_box = np.array([16.0, 16.0, 8.0, 8.0, 5.0, 6.0, math.radians(yaw_deg)])
+    targets = _one_location(gt_box)
+    start = _CORNERS[corner]
+    assert _decoded_yaw_error_deg(jnp.asarray(start), targets, gt_box) > 20.0
+    for weight in (0.0, 1.0):
+        _check_gradient(start, targets, weight)
+    # With the offset term, descent from either corner reaches the target's yaw.
+    assert _decoded_yaw_error_deg(_descend(start, targets, 1.0), targets, gt_box) < 2.0
+
+
+def test_iou_loss_alone_has_a_basin_at_the_wrong_corner():
+    """The diagnosis behind the offset term (losses module doc): descent on the IoU loss from the
+    corner on the far side of the target stops at a box 10+ degrees off the target's yaw."""
+    gt_box = np.array([16.0, 16.0, 8.0, 6.0, 5.0, 6.0, math.radians(15.0)])
+    targets = _one_location(gt_box)
+    errors = {name: _decoded_yaw_error_deg(_descend(c, targets, 0.0), targets, gt_box)
+              for name, c in _CORNERS.items()}
+    assert errors["corner (0.5, -0.5)"] < 2.0  # the near side works
+    assert errors["corner (-0.5, 0.5)"] > 10.0, errors
+
+
+@pytest.mark.parametrize("start", [(0.2, -0.1), (-0.25, 0.05)])
+def test_yaw_gradient_at_a_rotated_prediction_of_an_axis_aligned_target(start):
+    gt_box = np.array([16.0, 16.0, 8.0, 8.0, 5.0, 6.0, 0.0])
+    targets = _one_location(gt_box)
+    assert float(targets["yaw_from_axis"][0, 0]) == 0.0
+    assert _decoded_yaw_error_deg(jnp.asarray(start), targets, gt_box) > 15.0
+    for weight in (0.0, 1.0):
+        _check_gradient(start, targets, weight)
+        assert _decoded_yaw_error_deg(_descend(start, targets, weight), targets, gt_box) < 2.0
+
+
+def test_offset_term_values():
+    """L_off: smooth L1 (beta 1/9) of the raw offsets at rotated positives only."""
+    rotated = _one_location(np.array([16.0, 16.0, 8.0, 8.0, 5.0, 6.0, math.radians(30.0)]))
+    tilted = _one_location(np.array([16.0, 16.0, 8.0, 8.0, 5.0, 6.0, math.radians(-3.0)]))
+    for targets, expected in ((rotated, (0.3 - 1 / 18) + 4.5 * 0.05**2), (tilted, 0.0)):
+        box = targets["box"].at[..., 6].add(0.3).at[..., 7].add(-0.05)
+        _, parts = losses.fcos_loss(jnp.zeros((1, 1)), box, jnp.zeros((1, 1)), jnp.ones((1, 1), bool),
+                                    targets, offset_weight=2.0)
+        assert float(parts["offset"]) == pytest.approx(expected, rel=1e-4)
