@@ -81,7 +81,8 @@ def main(argv=None) -> int:
             rows.append(match_yaw(scene.boxes, props.boxes[:TOP_K]))
     summary = summarize(np.concatenate(rows))
     top_k = max(1, max(len(b) for b in pred_boxes))
-    metrics = evaluate_proposals(pred_boxes, pred_scores, gt_boxes, top_ks=(top_k,), iou_thresholds=(0.25, 0.5))
+    metrics = evaluate_proposals(pred_boxes, pred_scores, gt_boxes, top_ks=(top_k,),
+                                 iou_thresholds=(0.25, 0.5))
     overall = {k: metrics[k] for k in ("recall_25", "recall_50", "ap_25", "ap_50", "num_scenes", "num_gt")}
     result = {"data_root": args.data_root, "split": args.split, "checkpoint": args.checkpoint or "shipped",
               "rotated_threshold_deg": ROTATED_DEG, "top_k": TOP_K, **summary, "all_proposals": overall}

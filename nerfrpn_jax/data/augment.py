@@ -21,7 +21,12 @@ enclosed its object still does:
   theta + a. Same output shape; content scaled up (s > 1) or rotated past the border is cut.
 
 `augment_scene` draws each transform with its probability from one PRNG key, and wraps the
-final theta of real boxes to [-pi/2, pi/2) (the same boxes, yaw has period pi). rot90 changes
+final theta of real boxes to [-pi/2, pi/2) (the same boxes, yaw has period pi). The rotation
+angle is U(-max_angle, max_angle): the paper's +-10 degrees by default; ``max_angle = pi/4`` with
+the flips and rot90 makes the yaw of every object uniform modulo 90 degrees (full-circle yaw
+augmentation). Rotation about the grid centre cuts content that leaves the grid: for the synthetic
+rooms padded square, +-45 degrees puts a corner of 27 % of the boxes and the centre of 12 % outside
+(+-10 degrees: 9 % and 0.4 %); such boxes keep their full extent. rot90 changes
 the shape unless W == L, and a jit-compiled branch must keep its shape, so `augment_scene`
 applies rot90 only to grids with W == L and raises for W != L with p_rot90 > 0: pad batches
 square (`nerfrpn_jax.data.batching.pad_batch(..., square_xy=True)`) or set p_rot90 = 0.
@@ -179,7 +184,7 @@ def augment_scene(
     max_angle: float = math.pi / 18,
     scale_range: tuple[float, float] = (0.9, 1.1),
 ) -> Augmented:
-    """Random flips of x and y, rot90 about z, then small rotation + scale (jit-able).
+    """Random flips of x and y, rot90 about z, then rotation + scale (jit-able).
 
     Each of flip x, flip y (each with ``p_flip``), rot90 (``p_rot90``) and rotate_scale
     (``p_rotate``, angle ~ U(-max_angle, max_angle) radians, scale ~ U(*scale_range)) is

@@ -115,6 +115,9 @@ TRANSFORMS = {
     "rotate+10deg_s1.1": lambda g, b, m: ROTATE(g, b, m, math.radians(10), 1.1),
     "rotate-10deg_s0.9": lambda g, b, m: ROTATE(g, b, m, math.radians(-10), 0.9),
     "rotate+35deg_s1.0": lambda g, b, m: ROTATE(g, b, m, math.radians(35), 1.0),
+    # Full-circle yaw augmentation draws any angle.
+    "rotate+135deg_s1.0": lambda g, b, m: ROTATE(g, b, m, math.radians(135), 1.0),
+    "rotate-170deg_s0.95": lambda g, b, m: ROTATE(g, b, m, math.radians(-170), 0.95),
 }
 
 
@@ -337,7 +340,7 @@ BOX_MAPS = {
 @given(
     box=BOX,
     name=st.sampled_from(["flip_x", "flip_y", "rot90_z", "rotate_scale"]),
-    angle=st.floats(-0.6, 0.6),
+    angle=st.floats(-math.pi, math.pi),
     scale=st.floats(0.8, 1.25),
 )
 def test_box_corners_follow_the_content_map(box, name, angle, scale):
@@ -358,3 +361,20 @@ def test_flips_are_involutions_on_any_boxes(boxes):
         twice = BOX_MAPS[name](once, mask, 0.0, 1.0)
         np.testing.assert_allclose(np.asarray(twice), boxes, atol=1e-5)
         np.testing.assert_array_equal(np.asarray(once)[~mask], boxes[~mask])
+
+
+def test_full_circle_yaw_augmentation_covers_every_yaw():
+    """Flips, rot90 and rotations in U(-45, 45) deg (``max_angle=pi/4``, ``p_rotate=1``) turn an
+    axis-aligned box to a yaw uniform modulo 90 deg: each 15-degree bin holds 1/6 of the draws."""
+    grid = np.zeros((8, 8, 4, 1), np.float32)
+    boxes = np.array([[4.0, 4.0, 2.0, 3.0, 1.0, 1.0, 0.0]], np.float32)
+    run = jax.jit(jax.vmap(lambda k: augment_scene(k, grid, boxes, np.ones(1, bool), max_angle=math.pi / 4,
+                                                   p_rotate=1.0, scale_range=(1.0, 1.0)).boxes[0, 6]))
+    yaws = np.asarray(run(jax.random.split(jax.random.key(0), 3000)), np.float64)
+    mod90 = np.degrees((yaws + math.pi / 4) % (math.pi / 2) - math.pi / 4)
+    counts, _ = np.histogram(mod90, bins=6, range=(-45, 45))
+    np.testing.assert_allclose(counts / len(yaws), 1 / 6, atol=0.03)
+    # and the default +-10 deg does not: no draw more than 10 deg from the axes.
+    small = jax.jit(jax.vmap(lambda k: augment_scene(k, grid, boxes, np.ones(1, bool)).boxes[0, 6]))
+    yaws = np.asarray(small(jax.random.split(jax.random.key(1), 500)), np.float64)
+    assert np.degrees(np.abs((yaws + math.pi / 4) % (math.pi / 2) - math.pi / 4)).max() <= 10.0 + 1e-3

@@ -6,9 +6,11 @@ boxes each, yawed 15-35 degrees either way from the axes. Model: one stride-4 co
 as the backbone, the real `FCOSHead` (one level), `fcos_targets` and `losses.fcos_loss`. The
 offset outputs start at the corner (-0.5, 0.5) of their range, where the first shipped model sat
 (every box decoded axis-aligned). Metric: the median yaw error (modulo 90 degrees) of the boxes
-decoded at the positive locations, against their GT. With the offset term (``offset_weight``) it
-falls well below its step-0 value; with the IoU loss alone it stays near it, the failure the
-term fixes.
+decoded at the positive locations, against their GT, must fall well below its step-0 value
+under the training loss with the offset term (``offset_weight`` 1). (Here, with the hull learnt
+at the same time from a wrong start, the IoU loss alone also gets there: 20.2 -> 0.6 degrees
+against 0.5 with the term; the trap the term removes is the one next to a right hull,
+tests/models/test_losses.py::test_iou_loss_alone_has_a_basin_at_the_wrong_corner.)
 """
 
 import math
@@ -18,7 +20,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-import pytest
 
 from nerfrpn_jax.models import fcos_head, fcos_targets, losses
 from nerfrpn_jax.models.conv3d import Conv3D
@@ -83,6 +84,7 @@ def _yaw_errors_deg(box_out, targets, locs, boxes):
 
 
 def _train(offset_weight):
+    """(median yaw error at step 0, after STEPS steps (deg), number of positives)."""
     grids, boxes = _rooms()
     level = tuple(n // STRIDE for n in SHAPE)
     locs, strides, ranges = fcos_targets.pyramid_locations([level], [STRIDE], [(-1.0, math.inf)])
@@ -91,10 +93,10 @@ def _train(offset_weight):
     assert np.all(np.asarray(targets["yaw_from_axis"])[np.asarray(targets["labels"])] > math.radians(14))
 
     model = TinyFCOS()
-    params = model.init(jax.random.key(0, impl="rbg"), grids)["params"]
+    init = model.init(jax.random.key(0, impl="rbg"), grids)["params"]
     # Start where the first shipped model sat: offsets at the corner (-0.5, 0.5), distances 1 stride.
-    bias = params["FCOSHead_0"]["bbox_pred"]["bias"]
-    params["FCOSHead_0"]["bbox_pred"]["bias"] = bias.at[:6].set(1.0).at[6:].set(jnp.array([-0.5, 0.5]))
+    bias = init["FCOSHead_0"]["bbox_pred"]["bias"]
+    init["FCOSHead_0"]["bbox_pred"]["bias"] = bias.at[:6].set(1.0).at[6:].set(jnp.array([-0.5, 0.5]))
     tx = optax.adam(3e-3)
 
     def forward(params):
@@ -107,35 +109,22 @@ def _train(offset_weight):
         return losses.fcos_loss(cls, box, ctr, valid, targets, offset_weight=offset_weight)[0]
 
     @jax.jit
-    def step(params, opt_state):
-        grads = jax.grad(loss)(params)
-        updates, opt_state = tx.update(grads, opt_state, params)
-        return optax.apply_updates(params, updates), opt_state
+    def train(params):
+        def step(_, carry):
+            params, opt_state = carry
+            updates, opt_state = tx.update(jax.grad(loss)(params), opt_state, params)
+            return optax.apply_updates(params, updates), opt_state
+
+        return jax.lax.fori_loop(0, STEPS, step, (params, tx.init(params)))[0]
 
     predict = jax.jit(lambda p: forward(p)[1])
-    before = _yaw_errors_deg(predict(params), targets, locs, boxes)
-    opt_state = tx.init(params)
-    for _ in range(STEPS):
-        params, opt_state = step(params, opt_state)
-    after = _yaw_errors_deg(predict(params), targets, locs, boxes)
+    before = _yaw_errors_deg(predict(init), targets, locs, boxes)
+    after = _yaw_errors_deg(predict(train(init)), targets, locs, boxes)
     return float(np.median(before)), float(np.median(after)), len(before)
 
 
-@pytest.fixture(scope="module")
-def runs():
-    return {w: _train(w) for w in (1.0, 0.0)}
-
-
-def test_offset_term_teaches_the_yaw_of_rotated_objects(runs):
-    before, after, positives = runs[1.0]
+def test_training_teaches_the_yaw_of_rotated_objects():
+    before, after, positives = _train(1.0)
     assert positives >= 4 * NUM_ROOMS
     assert before > 15.0  # axis-aligned boxes for 15-35 degree objects
     assert after < 0.3 * before, (before, after)
-
-
-def test_iou_loss_alone_stays_near_axis_aligned(runs):
-    """Documents the failure the offset term fixes (module doc); if the IoU loss alone ever
-    learns the yaw here, the term's reason in `losses` needs revisiting."""
-    before, after, _ = runs[0.0]
-    after_with_term = runs[1.0][1]
-    assert after > 2.0 * after_with_term, (before, after, after_with_term)
