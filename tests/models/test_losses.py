@@ -316,15 +316,24 @@ def _descend(start, targets, offset_weight, steps=300, lr=0.01):
 
 
 def _check_gradient(offsets, targets, offset_weight):
-    """Non-zero, finite, and the loss falls along -grad at the rate the gradient says."""
+    """Non-zero and finite at ``offsets``, a descent direction there, and equal to central finite
+    differences at a point 4 % closer to the range's centre (the exact corners are kinks of the
+    rectification's max(r0, r1), where jnp returns the mean of the two one-sided slopes)."""
     offsets = jnp.asarray(offsets, jnp.float32)
     value, grad = _offset_vg(offsets, targets, offset_weight)
     grad = np.asarray(grad, np.float64)
     norm = np.linalg.norm(grad)
     assert np.all(np.isfinite(grad)) and norm > 0.05, grad
+    step = jnp.asarray(1e-3 * grad / norm, jnp.float32)
+    assert float(_offset_vg(offsets - step, targets, offset_weight)[0]) < float(value)
+    inner = 0.96 * offsets
+    grad_inner = np.asarray(_offset_vg(inner, targets, offset_weight)[1], np.float64)
     h = 1e-3
-    moved = float(_offset_vg(offsets - h * jnp.asarray(grad / norm, jnp.float32), targets, offset_weight)[0])
-    assert (moved - float(value)) / h == pytest.approx(-norm, rel=0.1)
+    for k in range(2):
+        e = jnp.zeros(2).at[k].set(h)
+        fd = (float(_offset_vg(inner + e, targets, offset_weight)[0])
+              - float(_offset_vg(inner - e, targets, offset_weight)[0])) / (2 * h)
+        assert fd == pytest.approx(grad_inner[k], rel=0.05, abs=0.02), (k, fd, grad_inner)
 
 
 @pytest.mark.parametrize("yaw_deg", [30.0, -25.0])

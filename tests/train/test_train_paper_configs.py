@@ -57,7 +57,8 @@ def test_paper_config_train_step_and_predict_shapes(head, backbone):
             lambda s, b: model.loss(s.params, s.model_state, b, jax.random.PRNGKey(0), None), state, batch)
         assert loss.shape == ()
         assert jax.tree.structure(new_model_state) == jax.tree.structure(state.model_state)
-    assert set(parts) == ({"objectness", "box"} if head == "anchor" else {"cls", "box", "centerness"})
+    fcos_parts = {"cls", "box", "centerness", "offset"}
+    assert set(parts) == ({"objectness", "box"} if head == "anchor" else fcos_parts)
     out = jax.eval_shape(lambda s, b: step_lib.make_predict_step(model)(s, b), state, batch)
     k = config.postprocess.post_nms_top_k
     assert out["boxes"].shape == (1, k, 7) and out["scores"].shape == (1, k) and out["valid"].shape == (1, k)
