@@ -1,9 +1,9 @@
 """The yaw remedies compared: one table from `eval_yaw.py` results of runs fine-tuned from the same model.
 
     python experiments/yaw_remedies.py --out experiments/results/yaw_remedies.json \
-        --run "shipped=eval/shipped.json" --run "iou only, 300 steps=eval/A.json" ...
+        --run "shipped::eval/shipped.json" --run "offset term::eval/B.json::nerfrpn train ..."
 
-Each ``--run LABEL=EVAL_JSON[=COMMAND]`` names an `eval_yaw.py` output (same data root and split for
+Each ``--run LABEL::EVAL_JSON[::COMMAND]`` names an `eval_yaw.py` output (same data root and split for
 all); the optional third field records the training command. Columns: the median yaw error
 (deg, modulo 90) and recall@0.5 (best IoU among the top 100) of the boxes more than 10 deg off
 the axes, the median yaw error of the others, and R@0.5 / AP@0.25 / AP@0.5 over all proposals.
@@ -36,15 +36,15 @@ def row(label: str, result: dict, command: str | None) -> dict:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--run", action="append", required=True, help="LABEL=EVAL_JSON[=COMMAND]")
+    parser.add_argument("--run", action="append", required=True, help="LABEL::EVAL_JSON[::COMMAND]")
     parser.add_argument("--out", required=True)
     parser.add_argument("--note", default="")
     args = parser.parse_args(argv)
     rows, sources = [], set()
     for spec in args.run:
-        parts = spec.split("=", 2)
+        parts = spec.split("::", 2)
         if len(parts) < 2:
-            print(f"yaw_remedies: --run {spec!r}: expected LABEL=EVAL_JSON[=COMMAND]", file=sys.stderr)
+            print(f"yaw_remedies: --run {spec!r}: expected LABEL::EVAL_JSON[::COMMAND]", file=sys.stderr)
             return 2
         with open(parts[1]) as f:
             result = json.load(f)
