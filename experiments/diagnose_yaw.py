@@ -6,7 +6,7 @@
 1. Loss landscape (no data): a rotated target box (voxels, one FCOS location at its centre,
    stride 1) and a prediction with the target's hull and midpoint offsets (alpha, beta). For each
    target (w, l, yaw) it records the loss and its gradient w.r.t. the offsets at both axis-aligned
-   corners (0.5, -0.5) and (-0.5, 0.5), and where 300 steps of gradient descent on the offsets
+   corners (0.5, -0.5) and (-0.5, 0.5), and where 2000 steps of gradient descent on the offsets
    (lr 0.01) from each corner end: the yaw error (deg, modulo 90) of the decoded box, with the
    IoU loss alone (offset_weight 0) and with the offset term (offset_weight 1).
 2. The model (default: the shipped one) on the first ``--scenes`` test rooms: its raw offsets at
@@ -57,7 +57,7 @@ def offset_loss(offsets, targets, offset_weight):
 def landscape() -> list[dict]:
     vg = jax.jit(jax.value_and_grad(offset_loss))
     rows = []
-    for w, l in ((8.0, 4.0), (6.0, 5.0), (5.0, 5.0), (12.0, 2.0)):
+    for w, l in ((4.0, 2.0), (3.0, 2.5), (2.0, 2.0), (6.0, 1.0)):
         for yaw_deg in (15, 30, 45, 60, 75, -30):
             gt_box = np.array([16.0, 16.0, 8.0, w, l, 6.0, math.radians(yaw_deg)])
             targets = one_location_targets(gt_box)
@@ -69,7 +69,7 @@ def landscape() -> list[dict]:
                 row[f"iou_grad_at_{name}"] = np.asarray(grad).round(4).tolist()
                 for weight in (0.0, 1.0):
                     offsets = jnp.asarray(corner, jnp.float32)
-                    for _ in range(300):
+                    for _ in range(2000):
                         offsets = offsets - 0.01 * vg(offsets, targets, weight)[1]
                     box = targets["box"][0, 0].at[6:].set(jnp.clip(offsets, -0.5, 0.5))
                     theta = float(fcos_head.decode_boxes(box, jnp.asarray(gt_box[:3]), 1.0)[6])

@@ -31,12 +31,16 @@ Why ``L_off``. The IoU loss alone does not teach the yaw. For a fixed hull the b
 all four hull edges form a loop (yaw modulo pi/2), which the offsets cut open at the axis-aligned
 box: it is both corners (0.5, -0.5) and (-0.5, 0.5) of the range, and a near-axis yaw of either
 sign sits next to one of them. Each corner is a basin of the IoU loss: descending from the
-"wrong" corner ends at a local minimum 18-36 degrees off the target's yaw
-(experiments/diagnose_yaw.py), and the first shipped model's offsets sat next to (-0.5, 0.5) at
-every positive while 74 % of the rotated targets lie on the other side. ``L_off`` is convex in
-the offsets, so it pulls across. Near-axis targets are left out of it on purpose: their offsets
-flip between the corners with the sign of a small tilt, and regressing them would average the two
-corners into a 45-degree box; the IoU loss treats both corners alike, so it handles them.
+"wrong" corner ends at a local minimum 18-36 degrees off the target's yaw (4x2, 3x2.5, 2x2 and
+6x1 stride boxes at 15 and 75 degrees, 2000 descent steps of 0.01; experiments/diagnose_yaw.py),
+and the first shipped model's offsets sat next to (-0.5, 0.5) at every positive while 74 % of
+the rotated targets lie on the other side. ``L_off`` is convex in the offsets, so it pulls
+across. Near-axis targets are left out of it on purpose: their offsets flip between the corners
+with the sign of a small tilt, and regressing them would average the two corners into a
+45-degree box; the IoU loss treats both corners alike, so it handles them. Measured on the
+synthetic rooms (experiments/results/yaw_remedies.json), 150 fine-tuning steps with the term
+moved the rotated boxes' median yaw error from 28.5 to 22.8 degrees but the axis-aligned boxes'
+from 2.1 to 19.5 degrees, so ``offset_weight`` stays 0 by default.
 
 IoU-type losses: ``"iou"`` = ``-log((I + 1) / (U + 1))`` (UnitBox with the reference's +1),
 ``"linear_iou"`` = ``1 - IoU``, ``"giou"`` = ``1 - GIoU``, ``"diou"`` = ``1 - DIoU``, all on
