@@ -101,8 +101,8 @@ def _train(offset_weight):
 
     def forward(params):
         out = model.apply({"params": params}, grids)
-        flat = lambda k, *tail: out[k].reshape((NUM_ROOMS, -1) + tail)  # noqa: E731
-        return flat("cls_logits"), flat("box", fcos_head.BOX_DIM), flat("centerness_logits")
+        box = out["box"].reshape(NUM_ROOMS, -1, fcos_head.BOX_DIM)
+        return out["cls_logits"].reshape(NUM_ROOMS, -1), box, out["centerness_logits"].reshape(NUM_ROOMS, -1)
 
     def loss(params):
         cls, box, ctr = forward(params)
