@@ -15,6 +15,9 @@ This module imports nothing from the package, so every layer may raise these.
 
 from __future__ import annotations
 
+import contextlib
+import functools
+
 EXIT_USER_ERROR = 2
 EXIT_DIVERGED = 3
 EXIT_INTERRUPTED = 130
@@ -46,3 +49,26 @@ class DivergedError(NerfRpnError, RuntimeError):
     """Training stopped because its losses stayed non-finite."""
 
     exit_code = EXIT_DIVERGED
+
+
+@contextlib.contextmanager
+def user_errors():
+    """Turns the library's ValueErrors about the user's input (their messages name the file,
+    key or value) into `InputError`s, for the body of a CLI command."""
+    try:
+        yield
+    except ValueError as e:
+        if isinstance(e, NerfRpnError):
+            raise
+        raise InputError(str(e)) from e
+
+
+def command(func):
+    """Decorates a CLI command function so that its body runs under `user_errors`."""
+
+    @functools.wraps(func)
+    def run(*args, **kwargs):
+        with user_errors():
+            return func(*args, **kwargs)
+
+    return run

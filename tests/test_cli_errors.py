@@ -283,7 +283,7 @@ CASES = [
     # nerf: captures
     Case("nerf-fit-no-transforms", "nerf fit --data {nerf_none} --out {tmp}/f1", ("{nerf_none}", "transforms")),
     Case("nerf-fit-invalid-json", "nerf fit --data {nerf_badjson} --out {tmp}/f2",
-         ("transforms.json", "invalid JSON")),
+         ("transforms.json", "not valid JSON")),
     Case("nerf-fit-missing-image", "nerf fit --data {nerf_noimage} --out {tmp}/f3", ("000.png",)),
     Case("nerf-fit-corrupt-image", "nerf fit --data {nerf_corruptimage} --out {tmp}/f4", ("001.png",)),
     Case("nerf-fit-nan-pose", "nerf fit --data {nerf_nanpose} --out {tmp}/f5", ("frame 0", "finite")),

@@ -16,11 +16,10 @@ from __future__ import annotations
 
 import argparse
 import sys
-from contextlib import contextmanager
 
 from nerfrpn_jax import argtypes
 from nerfrpn_jax.data.density import DENSITY_MODES
-from nerfrpn_jax.errors import InputError
+from nerfrpn_jax.errors import InputError, user_errors
 
 METHODS = ("model", "threshold")
 
@@ -125,24 +124,13 @@ def make_method(args):
     return ModelMethod(load_model(args.checkpoint), input_scale=args.input_scale)
 
 
-@contextmanager
-def _library_errors():
-    """Library ValueErrors about the user's input (they name the file or value) -> InputError."""
-    try:
-        yield
-    except ValueError as e:
-        if isinstance(e, InputError):
-            raise
-        raise InputError(str(e)) from e
-
-
 def run_eval(args: argparse.Namespace) -> int:
     from nerfrpn_jax import files
     from nerfrpn_jax.detect.split_eval import evaluate_method_on_split, format_per_scene
     from nerfrpn_jax.evaluation import format_table
 
     files.check_output_file(args.json, "--json", suffixes=(".json",))
-    with _library_errors():
+    with user_errors():
         method = make_method(args)
         metrics = evaluate_method_on_split(method, args.data_root, args.split_file, args.split,
                                            density=args.density, progress=not args.quiet,
@@ -169,7 +157,7 @@ def run_detect(args: argparse.Namespace) -> int:
         raise InputError("--saliency needs --nerf-run or --ngp and --method model (it differentiates the "
                          "one-graph function in the field)")
     files.check_output_dir(args.out, overwrite=args.overwrite)
-    with _library_errors():
+    with user_errors():
         method = make_method(args)
         if args.features:
             item = sources.grid_from_features(args.features, args.density)

@@ -16,7 +16,9 @@ from __future__ import annotations
 
 import json
 import os
-import sys
+
+from nerfrpn_jax import argtypes
+from nerfrpn_jax.errors import InputError, command
 
 
 def register(subparsers) -> None:
@@ -31,19 +33,26 @@ def register(subparsers) -> None:
     fit = sub.add_parser(
         "fit", help="fit a field to a transforms.json scene",
         description="Fit a field to SCENE_DIR/transforms.json (or transforms_train.json) and write "
-                    "RUN_DIR (config, cameras, orbax checkpoints, metrics.json with held-out PSNR).",
+                    "RUN_DIR (config, cameras, orbax checkpoints, metrics.json with held-out PSNR). "
+                    "RUN_DIR is written whole when the fit ends (staged beside it until then).",
+        epilog="example:\n  nerfrpn nerf fit --data data/synth/nerf/synth_00000 --out runs/nerf_00000 "
+               "--steps 700",
     )
     fit.add_argument("--data", required=True, help="scene folder with transforms.json and images")
-    fit.add_argument("--out", required=True, help="run folder to write")
-    fit.add_argument("--steps", type=int, default=None, help="training steps (default from TrainConfig)")
-    fit.add_argument("--batch-rays", type=int, default=None, help="rays per step")
-    fit.add_argument("--samples-per-ray", type=int, default=None, help="field evaluations per ray")
-    fit.add_argument("--seed", type=int, default=0, help="seed (default 0)")
-    fit.add_argument("--holdout-every", type=int, default=None,
+    fit.add_argument("--out", required=True, help="run folder to write (new or empty, see --overwrite)")
+    fit.add_argument("--overwrite", action="store_true",
+                     help="replace a non-empty --out entirely (its old checkpoints are removed)")
+    fit.add_argument("--steps", type=argtypes.positive_int, default=None,
+                     help="training steps (default from TrainConfig)")
+    fit.add_argument("--batch-rays", type=argtypes.positive_int, default=None, help="rays per step")
+    fit.add_argument("--samples-per-ray", type=argtypes.positive_int, default=None,
+                     help="field evaluations per ray")
+    fit.add_argument("--seed", type=argtypes.count, default=0, help="seed (default 0)")
+    fit.add_argument("--holdout-every", type=argtypes.count, default=None,
                      help="hold out every n-th frame of a single transforms.json (0: none)")
     fit.add_argument("--no-depth", action="store_true", help="ignore depth files")
     fit.add_argument("--quiet", action="store_true", help="no progress bar")
-    fit.set_defaults(func=run_fit)
+    fit.set_defaults(func=command(run_fit))
 
     rend = sub.add_parser(
         "render", help="render one camera of a run to a PNG",
@@ -52,9 +61,9 @@ def register(subparsers) -> None:
     )
     rend.add_argument("--run", required=True, help="run folder")
     rend.add_argument("--out", required=True, help="output PNG")
-    rend.add_argument("--frame", type=int, default=None, help="frame index K")
+    rend.add_argument("--frame", type=argtypes.count, default=None, help="frame index K")
     rend.add_argument("--depth-out", default=None, help="also write a depth PNG here")
-    rend.set_defaults(func=run_render)
+    rend.set_defaults(func=command(run_render))
 
     samp = sub.add_parser(
         "sample", help="sample the detection grid (released features npz layout)",
@@ -67,8 +76,9 @@ def register(subparsers) -> None:
     samp.add_argument("--run", required=True, help="run folder")
     samp.add_argument("--out", required=True, help="output features .npz")
     _grid_args(samp)
-    samp.add_argument("--max-dirs", type=int, default=32, help="at most this many view directions (default 32)")
-    samp.set_defaults(func=run_sample)
+    samp.add_argument("--max-dirs", type=argtypes.positive_int, default=32,
+                      help="at most this many view directions (default 32)")
+    samp.set_defaults(func=command(run_sample))
 
     imp = sub.add_parser(
         "import-ngp", help="sample the detection grid from an instant-ngp snapshot",
@@ -83,12 +93,13 @@ def register(subparsers) -> None:
     imp.add_argument("--bbox-min", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
                      help="world box to sample (metres, scene frame)")
     imp.add_argument("--bbox-max", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"))
-    imp.add_argument("--n-dirs", type=int, default=32, help="directions on the sphere (default 32)")
+    imp.add_argument("--n-dirs", type=argtypes.positive_int, default=32,
+                     help="directions on the sphere (default 32)")
     imp.add_argument("--transforms", default=None,
                      help="the capture's transforms.json (or its folder): its instant-ngp frame (scale, "
                           "offset, aabb_scale, aabb) must match the snapshot's; RGB is averaged over its "
                           "camera directions and its box (bbox_min/bbox_max or aabb) is the default box")
-    imp.set_defaults(func=run_import)
+    imp.set_defaults(func=command(run_import))
 
     exp = sub.add_parser(
         "export-ngp", help="write a run's field as an instant-ngp snapshot",
@@ -103,15 +114,16 @@ def register(subparsers) -> None:
     exp.add_argument("--transforms-out", default=None,
                      help="also write a transforms.json of the run's training frames whose scale / offset / "
                           "aabb_scale are the field's, so instant-ngp loading it with the snapshot agrees")
-    exp.set_defaults(func=run_export)
+    exp.set_defaults(func=command(run_export))
 
 
 def _grid_args(p) -> None:
-    p.add_argument("--max-res", type=int, default=160, help="voxels along the longest side (default 160)")
+    p.add_argument("--max-res", type=argtypes.int_range(8, 2048), default=160,
+                   help="voxels along the longest side (default 160)")
     p.add_argument("--bbox-from", default=None, help="features .npz whose bbox_min/bbox_max/resolution to reuse")
-    p.add_argument("--enlarge", type=float, default=None,
+    p.add_argument("--enlarge", type=argtypes.float_range(0.0, 1.0), default=None,
                    help="fraction of the box added on every side (default 0.02; not with --bbox-from)")
-    p.add_argument("--delta", type=float, default=0.01, help="alpha = 1 - exp(-sigma * delta) (default 0.01)")
+    p.add_argument("--delta", type=argtypes.positive_float, default=0.01, help="alpha = 1 - exp(-sigma * delta) (default 0.01)")
     p.add_argument("--density-out", choices=("alpha", "ngp_exp"), default="alpha",
                    help="store alpha (default) or the raw log density (mode ngp_exp)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -123,9 +135,9 @@ def _grid_args(p) -> None:
 def run_fit(args) -> int:
     import dataclasses
 
+    from nerfrpn_jax import files
     from nerfrpn_jax.nerf import fit, rays, run_folder
     from nerfrpn_jax.nerf.fit_config import DEFAULT_RENDER, TrainConfig
-    from nerfrpn_jax.training import NonFiniteLossError
 
     config = TrainConfig(seed=args.seed)
     overrides = {"steps": args.steps, "batch_rays": args.batch_rays, "holdout_every": args.holdout_every}
@@ -133,14 +145,12 @@ def run_fit(args) -> int:
     render_config = DEFAULT_RENDER
     if args.samples_per_ray:
         render_config = dataclasses.replace(render_config, n_samples=args.samples_per_ray)
+    files.check_output_dir(args.out, overwrite=args.overwrite)
     scene = rays.read_scene(args.data, holdout_every=config.holdout_every, with_depth=not args.no_depth)
-    try:
+    with files.staged_dir(args.out, overwrite=args.overwrite) as staging:
         metrics = fit.fit(
-            args.data, args.out, config, render_config=render_config, progress=not args.quiet, scene=scene
+            args.data, str(staging), config, render_config=render_config, progress=not args.quiet, scene=scene
         )
-    except NonFiniteLossError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 3
     print(json.dumps(metrics, indent=2))
     print(f"held-out PSNR {metrics['psnr_test']:.2f} dB over {len(metrics['psnr_test_views'])} "
           f"{metrics['eval_split']} views; wrote {os.path.join(args.out, run_folder.METRICS_FILE)}")
@@ -150,9 +160,13 @@ def run_fit(args) -> int:
 def run_render(args) -> int:
     import numpy as np
 
+    from nerfrpn_jax import files
     from nerfrpn_jax.nerf import run_folder, views
     from nerfrpn_jax.nerf.images import write_depth_png, write_png
 
+    files.check_output_file(args.out, suffixes=(".png",))
+    if args.depth_out:
+        files.check_output_file(args.depth_out, "--depth-out", suffixes=(".png",))
     run = run_folder.load_run(args.run)
     cameras, index, target = _frame(run, args.run, args.frame)
     rgb, depth = views.render_image(
@@ -218,25 +232,19 @@ def _grid_from(args, default_box):
 def _read_reference_grid(path):
     import numpy as np
 
+    from nerfrpn_jax import files
     from nerfrpn_jax.boxes import GridFrame
     from nerfrpn_jax.data import layout
     from nerfrpn_jax.nerf.grid_export import features_location
 
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            keys = set(data.files)
-            missing = {"bbox_min", "bbox_max"} - keys
-            if missing:
-                raise ValueError(f"{path}: --bbox-from file lacks {', '.join(sorted(missing))}")
-            lo, hi = np.asarray(data["bbox_min"], np.float64), np.asarray(data["bbox_max"], np.float64)
-            if "resolution" in keys:
-                res = tuple(int(v) for v in np.asarray(data["resolution"]).reshape(-1))
-            elif "rgbsigma" in keys and data["rgbsigma"].ndim == 4:
-                res = tuple(data["rgbsigma"].shape[:3])
-            else:
-                raise ValueError(f"{path}: --bbox-from file has neither resolution nor a (W, L, H, 4) rgbsigma")
-    except (OSError, EOFError) as e:
-        raise ValueError(f"{path}: cannot read --bbox-from file ({e})") from e
+    data = files.read_npz(path, "--bbox-from", required=("bbox_min", "bbox_max"))
+    lo, hi = np.asarray(data["bbox_min"], np.float64), np.asarray(data["bbox_max"], np.float64)
+    if "resolution" in data:
+        res = tuple(int(v) for v in np.asarray(data["resolution"]).reshape(-1))
+    elif "rgbsigma" in data and data["rgbsigma"].ndim == 4:
+        res = tuple(data["rgbsigma"].shape[:3])
+    else:
+        raise InputError(f"--bbox-from {path}: has neither resolution nor a (W, L, H, 4) rgbsigma")
     grid = GridFrame(tuple(lo), tuple(hi), res)
     boxes = categories = None
     root, name = features_location(path)
@@ -257,9 +265,11 @@ def _density_mode(args) -> str:
 def run_sample(args) -> int:
     import numpy as np
 
+    from nerfrpn_jax import files
     from nerfrpn_jax.nerf import run_folder, sampler
     from nerfrpn_jax.nerf.grid_export import write_features
 
+    files.check_output_file(args.out, suffixes=(".npz",))
     run = run_folder.load_run(args.run)
     grid, boxes, categories = _grid_from(args, (run.bbox_min, run.bbox_max))
     directions = sampler.view_directions(run.train_cameras.forward, args.max_dirs)
@@ -289,9 +299,11 @@ def _report_grid(path, rgbsigma, grid, args) -> None:
 def run_import(args) -> int:
     import numpy as np
 
+    from nerfrpn_jax import files
     from nerfrpn_jax.nerf import ngp_snapshot, sampler
     from nerfrpn_jax.nerf.grid_export import occupied_box, write_features
 
+    files.check_output_file(args.out, suffixes=(".npz",))
     snap = ngp_snapshot.import_snapshot(args.snapshot)
     print(f"{args.snapshot}: layout {snap.info['layout_matched']} (checked "
           f"{snap.info['layouts_checked']}), per_level_scale {snap.info['per_level_scale']:.6f} "
@@ -352,8 +364,12 @@ def _check_capture_frame(path, snap):
 
 
 def run_export(args) -> int:
+    from nerfrpn_jax import files
     from nerfrpn_jax.nerf import ngp_snapshot, run_folder
 
+    files.check_output_file(args.out, suffixes=(".ingp", ".msgpack"))
+    if args.transforms_out:
+        files.check_output_file(args.transforms_out, "--transforms-out", suffixes=(".json",))
     run = run_folder.load_run(args.run)
     snap = ngp_snapshot.export_snapshot(
         args.out, run.params, run.field_config, padding=args.padding, density_grid=not args.no_density_grid,

@@ -79,6 +79,7 @@ from typing import Any, Optional
 import numpy as np
 
 from nerfrpn_jax import files
+from nerfrpn_jax.errors import InputError
 from nerfrpn_jax.nerf import field as field_lib
 from nerfrpn_jax.nerf import hashgrid
 from nerfrpn_jax.nerf.sh import SH_DEGREE, SH_DIM
@@ -94,7 +95,7 @@ _ZLIB_FIRST = 0x78
 _ACTIVATION_ENUM = {0: "none", 1: "relu", 2: "sigmoid", 3: "exp"}
 
 
-class SnapshotError(ValueError):
+class SnapshotError(InputError):
     """A snapshot is unreadable or its layout is not the one expected (message says which)."""
 
 
