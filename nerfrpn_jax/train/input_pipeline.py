@@ -23,6 +23,12 @@ alpha; ``mask`` (.., W, L, H) bool; ``boxes`` (.., G, 7) voxels; ``box_mask`` (.
 ``sizes`` (.., 3) int32 unpadded (W, L, H); ``index`` (..,) int32; ``valid`` (..,) bool (False
 for the filler scenes that complete the last eval batch). The scene names travel beside the
 arrays (`HostBatch.names`), never into the jitted step.
+
+Categories. A `SceneSource` given a category vocabulary (a two-stage config's
+``rcnn.categories``) also loads each scene's ``labels/<scene>.json`` and batches carry
+``labels`` (.., G) int32: the box's category id (1..K, its name's position in the vocabulary
++ 1), -1 for padding rows and for every box of a scene without a labels file. A name outside
+the vocabulary is a `DatasetError` naming the file.
 """
 
 from __future__ import annotations
@@ -41,6 +47,7 @@ from nerfrpn_jax.data.layout import (
     DatasetError,
     MissingFileError,
     features_path,
+    labels_path,
     load_scene,
     load_split,
     obb_path,
@@ -217,19 +224,41 @@ class SceneSource:
     """Loads one scene as (grid (W, L, H, 4) float32 R, G, B, alpha, boxes (N, 7) voxels).
 
     Keeps up to ``cache_size`` loaded scenes in memory (least recently used dropped first).
+    With ``categories`` (the vocabulary, module doc) `labels` gives the boxes' category ids.
     """
 
-    def __init__(self, root, *, density: str | None = None, cache_size: int = 0):
+    def __init__(self, root, *, density: str | None = None, cache_size: int = 0,
+                 categories: Sequence[str] = ()):
         self.root = Path(root)
         self.density = density or None
         self.cache_size = int(cache_size)
+        self.categories = tuple(categories)
+        self._ids = {name: i + 1 for i, name in enumerate(self.categories)}
         self._cache: collections.OrderedDict[str, tuple[np.ndarray, np.ndarray]] = collections.OrderedDict()
+        self._labels: dict[str, np.ndarray] = {}
+
+    def labels(self, name: str) -> np.ndarray:
+        """(N,) int32 category ids of the scene's boxes (module doc); all -1 without a labels file."""
+        if name not in self._labels:
+            self._labels[name] = self._category_ids(load_scene(self.root, name, density=self.density))
+        return self._labels[name]
+
+    def _category_ids(self, scene) -> np.ndarray:
+        if scene.categories is None:
+            return np.full(len(scene.boxes), -1, np.int32)
+        unknown = sorted(set(scene.categories) - set(self._ids))
+        if unknown:
+            raise DatasetError(f"{labels_path(self.root, scene.name)}: categories {unknown} are not in "
+                               f"the config's vocabulary (rcnn.categories: {list(self.categories)})")
+        return np.asarray([self._ids[c] for c in scene.categories], np.int32)
 
     def load(self, name: str) -> tuple[np.ndarray, np.ndarray]:
         if name in self._cache:
             self._cache.move_to_end(name)
             return self._cache[name]
         scene = load_scene(self.root, name, density=self.density)
+        if self.categories:
+            self._labels[name] = self._category_ids(scene)
         item = (scene.grid(), scene.boxes)
         if self.cache_size > 0:
             self._cache[name] = item
@@ -263,6 +292,12 @@ def make_host_batch(
     arrays = dict(batch.arrays())
     arrays["index"] = np.asarray(positions, np.int32)
     arrays["valid"] = valid
+    if source.categories:
+        labels = np.full(arrays["box_mask"].shape, -1, np.int32)
+        for i, n in enumerate(names):
+            ids = source.labels(n)
+            labels[i, :len(ids)] = ids
+        arrays["labels"] = labels
     arrays = {k: _shard(v, local_devices) for k, v in arrays.items()}
     shown = [n if ok else "" for n, ok in zip(names, valid)]
     per = len(names) // local_devices

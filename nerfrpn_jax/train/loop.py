@@ -211,7 +211,10 @@ def _prepare(config, *, source, model, local_devices: int) -> _Setup:
                                                   max_boxes=dc.max_boxes)
         else:
             log.warning("split %r is empty: no evaluation", dc.eval_split)
-    source = source or input_pipeline.SceneSource(dc.root, density=dc.density, cache_size=dc.cache_scenes)
+    from nerfrpn_jax.train.model import category_names
+
+    source = source or input_pipeline.SceneSource(dc.root, density=dc.density, cache_size=dc.cache_scenes,
+                                                  categories=category_names(config))
     try:
         batches = input_pipeline.TrainBatches(
             source, train_info, seed=dc.shuffle_seed, global_batch=tc.batch_size,
@@ -298,7 +301,8 @@ def warm_start(state: TrainState, source: str, tx) -> tuple[TrainState, str]:
     """``state`` with the parameters and model state (batch-norm statistics) of the detector
     checkpoint ``source`` (a workdir, a checkpoints/{best,latest}/<step> folder, or "shipped")
     and a fresh optimizer state (step, key and schedule start from scratch), and a note naming
-    the checkpoint for the log.
+    the checkpoint for the log. A two-stage model may start from an RPN checkpoint: its
+    second-stage parameters (``params["rcnn"]``), absent there, keep their initialisation.
 
     Raises:
       ValueError: the checkpoint's variables do not match the configured model (the first
@@ -313,16 +317,22 @@ def warm_start(state: TrainState, source: str, tx) -> tuple[TrainState, str]:
         got = jax.tree_util.tree_flatten_with_path(new)[0]
         want = jax.tree_util.tree_flatten_with_path(old)[0]
         got_shapes = {jax.tree_util.keystr(p): np.shape(a) for p, a in got}
+        kept = 0
         for path, leaf in want:
             key = jax.tree_util.keystr(path)
+            if name == "params" and key.startswith("['rcnn']") and key not in got_shapes:
+                kept += 1  # stage 2 on top of an RPN checkpoint
+                continue
             if got_shapes.get(key) != np.shape(leaf):
                 found = "missing" if key not in got_shapes else f"shape {got_shapes[key]}"
                 raise ValueError(
                     f"train.init_from={source}: {name}{key} is {found} in {loaded.path}, the "
                     f"configured model has shape {np.shape(leaf)}"
                 )
-        if len(got) != len(want):
+        if len(got) != len(want) - kept:
             raise ValueError(f"train.init_from={source}: {len(got)} {name} arrays, the model has {len(want)}")
+    if "rcnn" in state.params and "rcnn" not in params:
+        params = {**params, "rcnn": state.params["rcnn"]}
     params = jax.tree.map(np.asarray, params)
     state = state.replace(params=params, model_state=jax.tree.map(np.asarray, model_state),
                           opt_state=tx.init(params))
@@ -345,8 +355,11 @@ class _Run:
         devices = pmap_devices or jax.local_devices()
         self.local_devices = len(devices)
         self.p_state = replicate(state, devices, axis_name=step_lib.AXIS_NAME)
+        from nerfrpn_jax.train.model import trainable_mask
+
         self.p_train = step_lib.pmap_train_step(
-            step_lib.make_train_step(setup.model, setup.tx, setup.schedule, augment=setup.augment),
+            step_lib.make_train_step(setup.model, setup.tx, setup.schedule, augment=setup.augment,
+                                     trainable=trainable_mask(config, state.params)),
             devices=pmap_devices)
         self.p_predict = jax.pmap(step_lib.make_predict_step(setup.model), axis_name=step_lib.AXIS_NAME,
                                   devices=pmap_devices)

@@ -81,10 +81,21 @@ SCHEMA = {
 }
 
 
+# The optional second stage (``config.rcnn``, configs/rcnn_*.py): when present and enabled it
+# must hold these keys (`nerfrpn_jax.models.two_stage.SecondStageConfig` fields + ``enabled``).
+RCNN_SCHEMA = ("enabled", "num_rois", "roi_nms_iou", "output_size", "sampling_ratio", "pool", "enlarge",
+               "level_mode", "head_convs", "conv_width", "categories", "fg_iou", "num_samples",
+               "positive_fraction", "box_weight", "category_weight", "score_threshold", "nms_iou",
+               "max_detections", "refine", "freeze_rpn", "rpn_loss_weight")
+
+
 def check_config(config) -> None:
-    """Raises ValueError naming every `SCHEMA` key the config lacks, or an unknown head,
-    backbone or dataset preset."""
+    """Raises ValueError naming every `SCHEMA` key the config lacks (and `RCNN_SCHEMA` key of an
+    enabled ``rcnn`` group), or an unknown head, backbone or dataset preset."""
     missing = []
+    rcnn = config.get("rcnn")
+    if rcnn is not None and rcnn.get("enabled", False):
+        missing += [f"rcnn.{k}" for k in RCNN_SCHEMA if k not in rcnn]
     for group, keys in SCHEMA.items():
         node = config.get(group) if group else config
         if node is None:

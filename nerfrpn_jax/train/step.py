@@ -13,7 +13,10 @@ Train step, on each device's share of the global batch (arrays (b, ...), input_p
    the pmean, so every device takes the same decision -- selects with ``jnp.where`` between
    the updated and the unchanged params / model state / optimizer state. A skipped step still
    advances ``state.step`` (the data order and the schedule follow the iteration);
-5. the optimizer update with ``lr = schedule(state.step)`` (`optim.with_learning_rate`).
+5. the optimizer update with ``lr = schedule(state.step)`` (`optim.with_learning_rate`);
+   with a ``trainable`` mask (`nerfrpn_jax.train.model.trainable_mask`: a frozen RPN under a
+   second stage) the gradients and the updates of frozen parameters are zeroed, so neither
+   AdamW's moments nor its weight decay move them.
 
 The metrics (replicated) are ``loss``, the loss ``parts``, ``grad_norm`` (global L2 norm before
 clipping), ``lr``, ``finite`` (bool) and ``input_finite`` ((b,) bool per scene, False where the
@@ -73,11 +76,18 @@ def make_train_step(
     *,
     augment: dict | None,
     axis_name: str | None = AXIS_NAME,
+    trainable=None,
 ) -> Callable[[TrainState, dict], tuple[TrainState, dict]]:
     """The train step (module docstring) for ``jax.pmap(..., axis_name=axis_name)``.
 
     ``axis_name=None`` gives a single-device step for plain ``jax.jit`` (no collectives).
+    ``trainable``: optional pytree of bools like the params (False = frozen).
     """
+
+    def masked(tree):
+        if trainable is None:
+            return tree
+        return jax.tree.map(lambda x, t: x if t else jnp.zeros_like(x), tree, trainable)
 
     def mean(tree):
         return jax.lax.pmean(tree, axis_name) if axis_name is not None else tree
@@ -92,11 +102,13 @@ def make_train_step(
 
         (loss, (parts, model_state)), grads = jax.value_and_grad(objective, has_aux=True)(state.params)
         grads, loss, parts, model_state = mean((grads, loss, parts, model_state))
+        grads = masked(grads)
         finite = jnp.isfinite(loss) & all_finite(grads)
 
         lr = schedule(state.step)
         opt_state = optim.with_learning_rate(state.opt_state, lr)
         updates, opt_state = tx.update(grads, opt_state, state.params)
+        updates = masked(updates)
         params = optax.apply_updates(state.params, updates)
 
         def guarded(new, old):

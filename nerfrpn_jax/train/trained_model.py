@@ -77,12 +77,12 @@ class LoadedModel:
 
 
 def build_from_config(config):
-    """The `Detector` of a training config (`nerfrpn_jax.train.model.detector_options`)."""
-    from nerfrpn_jax.models.detector import build_detector
-    from nerfrpn_jax.train.model import detector_options
+    """The `Detector` of a training config (`nerfrpn_jax.train.model.detector_options`), or a
+    `TwoStageDetector` for a two-stage config (`nerfrpn_jax.train.model.build_model`)."""
+    from nerfrpn_jax.train.model import build_model
 
     try:
-        return build_detector(detector_options(config))
+        return build_model(config)
     except (AttributeError, KeyError, ValueError) as e:
         raise CheckpointError(f"the training config does not describe a detector: {e}") from e
 

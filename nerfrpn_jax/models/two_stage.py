@@ -1,0 +1,281 @@
+"""The two-stage detector: the RPN (`detector`), its proposals as RoIs, rotated RoI align on the
+FPN features and the second-stage head (paper supplement; reference notes section 9).
+
+Variables. `TwoStageDetector` holds the RPN's submodules under the RPN's own names
+(``features``: backbone + FPN, ``head``: the RPN head) and the second stage under ``rcnn``
+(`rcnn_head.RCNNHead`), so an RPN checkpoint's variables are a subset of a two-stage model's
+(``train.init_from`` warm-starts stage 2 from an RPN). ``apply(variables, grid, train)``
+returns the RPN head's raw outputs exactly as `detector.Detector` does (the RPN-only path);
+initialisation also initialises the second-stage head (on zero RoI features).
+
+Per batch (static shapes throughout, units voxels, boxes in the `nerfrpn_jax.boxes` convention):
+
+1. ``forward``: features (list of (B, W_l, L_l, H_l, C) levels) and the RPN outputs;
+2. RoIs: `detector.proposals_from_outputs` with the second stage's own post-processing
+   (``roi_nms_iou`` 0.3 and ``num_rois`` 2,500 in the paper): (B, N, 7) boxes, (B, N) valid;
+3. `roi_align.multilevel_roi_align` per scene (vmapped), each RoI enlarged by ``enlarge``
+   (1.2), max-pooled to ``output_size``^3 (3) bins from the FPN level its size selects;
+4. ``classify``: `RCNNHead` -> objectness logits, RoI-frame deltas, optional K + 1 category
+   logits (category 0 = background, 1..K = the config's vocabulary in order);
+5. training: `rcnn_targets.rcnn_targets` samples ``num_samples`` (256) RoIs (with the GT boxes
+   appended) before step 3 and `rcnn_losses.rcnn_loss` scores them; prediction:
+   `rcnn_postprocess.rcnn_detections` (score >= 0.5, NMS 0.1, refined or re-scored RoIs).
+
+Freezing (``freeze_rpn``, the default for training on top of a trained RPN): the extractor and
+the RPN head run in inference mode (batch-norm running statistics, no dropout) behind
+``stop_gradient``, no RPN loss is added, and the trainer masks their updates
+(`nerfrpn_jax.train.model.trainable_mask`). Fine-tuning (``freeze_rpn=False``) adds the RPN
+loss weighted by ``rpn_loss_weight`` and trains everything; the RoIs themselves are always
+``stop_gradient`` (as Faster R-CNN's approximate joint training).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from nerfrpn_jax.models import anchor_head, anchors, fcos_head, rcnn_losses, rcnn_postprocess
+from nerfrpn_jax.models import rcnn_targets, roi_align
+from nerfrpn_jax.models.backbones import FeatureExtractor
+from nerfrpn_jax.models.detector import Detector, DetectorConfig, head_loss, proposals_from_outputs
+from nerfrpn_jax.models.rcnn_head import RCNNHead
+
+PAPER_NUM_ROIS = 2500
+PAPER_ROI_NMS_IOU = 0.3
+
+
+@dataclasses.dataclass(frozen=True)
+class SecondStageConfig:
+    """Static settings of the second stage (paper defaults; units voxels).
+
+    RoIs: ``num_rois`` proposals after NMS at ``roi_nms_iou``. RoI align: ``output_size``,
+    ``sampling_ratio``, ``pool``, ``enlarge``, ``level_mode`` (`roi_align`). Head:
+    ``head_convs``, ``conv_width``, ``categories`` (the K names of category ids 1..K; empty:
+    no category output). Targets: ``fg_iou``, ``num_samples``, ``positive_fraction``. Loss:
+    ``box_weight`` (lambda), ``category_weight``. Test time: ``score_threshold``, ``nms_iou``,
+    ``max_detections`` (None: ``num_rois``), ``refine`` (False: re-score the RoIs only).
+    Training: ``freeze_rpn``, ``rpn_loss_weight`` (module doc).
+    """
+
+    num_rois: int = PAPER_NUM_ROIS
+    roi_nms_iou: float = PAPER_ROI_NMS_IOU
+    output_size: int = 3
+    sampling_ratio: int = 2
+    pool: str = "max"
+    enlarge: float = roi_align.DEFAULT_ENLARGE
+    level_mode: str = "size"
+    head_convs: int = 0
+    conv_width: int | None = None
+    categories: tuple = ()
+    fg_iou: float = rcnn_targets.PAPER_FG_IOU
+    num_samples: int = 256
+    positive_fraction: float = 0.5
+    box_weight: float = rcnn_losses.PAPER_BOX_WEIGHT
+    category_weight: float = 1.0
+    score_threshold: float = rcnn_postprocess.PAPER_SCORE_THRESHOLD
+    nms_iou: float = rcnn_postprocess.PAPER_NMS_IOU
+    max_detections: int | None = None
+    refine: bool = True
+    freeze_rpn: bool = True
+    rpn_loss_weight: float = 1.0
+
+    def __post_init__(self):
+        object.__setattr__(self, "categories", tuple(str(c) for c in self.categories))
+        if len(set(self.categories)) != len(self.categories):
+            raise ValueError(f"SecondStageConfig: categories must be distinct, found {self.categories}")
+        if self.num_rois < 1 or self.num_samples < 1:
+            raise ValueError(f"SecondStageConfig: num_rois and num_samples must be >= 1, found "
+                             f"{self.num_rois}, {self.num_samples}")
+
+    @property
+    def num_categories(self) -> int:
+        return len(self.categories)
+
+
+def second_stage_config(config: SecondStageConfig | Mapping | None = None) -> SecondStageConfig:
+    """A `SecondStageConfig` from itself, a dict / ConfigDict of its fields, or None (defaults).
+
+    Raises:
+      ValueError: an unknown field (naming it) or an invalid value."""
+    if isinstance(config, SecondStageConfig):
+        return config
+    fields = {} if config is None else dict(config.to_dict() if hasattr(config, "to_dict") else config)
+    known = {f.name for f in dataclasses.fields(SecondStageConfig)}
+    unknown = sorted(set(fields) - known)
+    if unknown:
+        raise ValueError(f"second_stage_config: unknown option(s) {unknown}; options: {sorted(known)}")
+    return SecondStageConfig(**fields)
+
+
+class TwoStageDetector(nn.Module):
+    """RPN + second stage (module doc). ``__call__(grid (B, W, L, H, C), train)`` -> the RPN
+    head's per-level raw outputs (as `Detector`)."""
+
+    config: DetectorConfig = DetectorConfig()
+    second: SecondStageConfig = SecondStageConfig()
+
+    def setup(self):
+        c = self.config
+        self.features = FeatureExtractor(backbone_name=c.backbone, backbone_kwargs=dict(c.backbone_kwargs),
+                                         fpn_channels=c.width, lowering=c.lowering,
+                                         mixed_precision=c.mixed_precision, remat=c.remat, dtype=c.dtype)
+        conv = dict(lowering=c.lowering, mixed_precision=c.mixed_precision)
+        if c.head == "anchor":
+            self.head = anchor_head.AnchorHead(width=c.width, num_anchors=len(anchors.anchor_ratios()),
+                                               num_convs=c.head_convs, **conv)
+        else:
+            self.head = fcos_head.FCOSHead(width=c.width, num_convs=c.head_convs,
+                                           num_levels=len(self.rpn.strides), num_groups=c.fcos_num_groups,
+                                           num_scales=c.fcos_num_scales, **conv)
+        s = self.second
+        self.rcnn = RCNNHead(num_convs=s.head_convs, conv_width=s.conv_width,
+                             num_categories=s.num_categories, **conv)
+
+    @property
+    def rpn(self) -> Detector:
+        """The RPN alone (same variables, the RPN's own post-processing)."""
+        return Detector(self.config, parent=None)
+
+    @property
+    def roi_source(self) -> Detector:
+        """The RPN with the second stage's RoI post-processing (``num_rois``, ``roi_nms_iou``)."""
+        return Detector(dataclasses.replace(self.config, post_nms_top_k=self.second.num_rois,
+                                            pre_nms_top_k=max(self.config.pre_nms_top_k, self.second.num_rois),
+                                            nms_iou=self.second.roi_nms_iou), parent=None)
+
+    @property
+    def strides(self) -> tuple[int, ...]:
+        return self.rpn.strides
+
+    def forward(self, grid, train: bool = False):
+        """(features: list of (B, W_l, L_l, H_l, C), RPN outputs: list of per-level dicts)."""
+        features = self.features(grid, train)
+        return features, self.head(features)
+
+    def classify(self, pooled):
+        """`RCNNHead` outputs of pooled RoI features (..., S, S, S, C)."""
+        return self.rcnn(pooled)
+
+    def __call__(self, grid, train: bool = False):
+        features, outputs = self.forward(grid, train)
+        if self.is_initializing():
+            s = self.second.output_size
+            width = features[0].shape[-1] * (len(features) if self.second.level_mode == "all" else 1)
+            self.classify(jnp.zeros((1, s, s, s, width), features[0].dtype))
+        return outputs
+
+
+def build_two_stage(config: DetectorConfig | Mapping | None = None,
+                    second: SecondStageConfig | Mapping | None = None) -> TwoStageDetector:
+    """A `TwoStageDetector` from RPN options (as `detector.build_detector`) and second-stage ones."""
+    from nerfrpn_jax.models.detector import build_detector
+
+    return TwoStageDetector(build_detector(config).config, second_stage_config(second))
+
+
+def pool_rois(model: TwoStageDetector, features, rois, sizes):
+    """RoI align of a batch: features list of (B, W_l, L_l, H_l, C), rois (B, N, 7) voxels,
+    sizes (B, 3) unpadded scene extent (voxels) -> (B, N, S, S, S, C')."""
+    s = model.second
+
+    def one(feats, boxes, size):
+        return roi_align.multilevel_roi_align(feats, boxes, model.strides, level_mode=s.level_mode,
+                                              output_size=s.output_size, sampling_ratio=s.sampling_ratio,
+                                              pool=s.pool, enlarge=s.enlarge, scene_size=size)
+
+    return jax.vmap(one)(list(features), rois, jnp.asarray(sizes, jnp.float32))
+
+
+def sizes_from_mask(mask):
+    """(B, W, L, H) bool real voxels -> (B, 3) float32 extent (last real index + 1 per axis)."""
+    out = []
+    for axis in (1, 2, 3):
+        other = tuple(a for a in (1, 2, 3) if a != axis)
+        occupied = jnp.any(mask, axis=other)  # (B, n)
+        index = jnp.arange(1, occupied.shape[1] + 1)
+        out.append(jnp.max(jnp.where(occupied, index, 0), axis=1))
+    return jnp.stack(out, axis=1).astype(jnp.float32)
+
+
+def loss_fn(model: TwoStageDetector, params, state, batch, key, *, train: bool = True, rngs=None):
+    """Training objective of the two-stage detector.
+
+    Args:
+      params, state: the ``"params"`` collection and the other collections.
+      batch: as `detector.loss_fn`, plus optional ``labels`` (B, M) int32 category ids
+        (1..K, < 1 unknown: `rcnn_targets`). The scene extent comes from ``batch["mask"]``
+        (`sizes_from_mask`), so augmented batches need no updated ``sizes``.
+      key: `jax.random` key (RPN anchor sampling and RoI sampling).
+      train: training mode of the RPN when it is not frozen. rngs: e.g. {"dropout": key}.
+
+    Returns:
+      ``(loss, (parts, new_state))``; parts: ``rcnn_objectness``, ``rcnn_box``,
+      ``rcnn_category``, ``rcnn_foreground`` and, when the RPN trains, its loss terms.
+    """
+    s = model.second
+    rpn_key, roi_key = jax.random.split(key)
+    variables = {"params": params, **state}
+    frozen = s.freeze_rpn or not train
+    if frozen:
+        features, outputs = model.apply(variables, batch["grid"], False, method=TwoStageDetector.forward)
+        features, outputs = jax.lax.stop_gradient((features, outputs))
+        new_state, rpn_total, parts = dict(state), 0.0, {}
+    else:
+        mutable = list(state) or False
+        result = model.apply(variables, batch["grid"], True, mutable=mutable, rngs=rngs or {},
+                             method=TwoStageDetector.forward)
+        (features, outputs), new_state = result if mutable else (result, state)
+        rpn_total, parts = head_loss(model.rpn, outputs, batch, rpn_key)
+        parts, new_state = dict(parts), dict(new_state)
+    sizes = sizes_from_mask(batch["mask"])
+    rois = proposals_from_outputs(model.roi_source, jax.lax.stop_gradient(outputs), batch["mask"], sizes)
+    targets = rcnn_targets.rcnn_targets(
+        roi_key, jax.lax.stop_gradient(rois["boxes"]), rois["valid"], batch["boxes"], batch["box_mask"],
+        batch.get("labels") if s.num_categories else None, fg_iou=s.fg_iou,
+        num_samples=s.num_samples, positive_fraction=s.positive_fraction)
+    pooled = pool_rois(model, features, targets["rois"], sizes)
+    head_out = model.apply(variables, pooled, method=TwoStageDetector.classify)
+    rcnn_total, rcnn_parts = rcnn_losses.rcnn_loss(head_out, targets, box_weight=s.box_weight,
+                                                   category_weight=s.category_weight)
+    total = rcnn_total + s.rpn_loss_weight * rpn_total
+    parts.update({"rcnn_objectness": rcnn_parts["objectness"], "rcnn_box": rcnn_parts["box"],
+                  "rcnn_category": rcnn_parts["category"],
+                  "rcnn_foreground": rcnn_parts["num_foreground"].astype(jnp.float32)})
+    return total, (parts, new_state)
+
+
+def stage_outputs(model: TwoStageDetector, variables, batch):
+    """Inference up to the second-stage head: ``rois`` (B, N, 7), ``roi_scores`` (B, N) RPN
+    scores, ``roi_valid`` (B, N) and ``head`` (`RCNNHead` outputs on the RoIs), from
+    ``batch["grid"]``, ``batch["mask"]`` and ``batch["sizes"]`` (B, 3)."""
+    features, outputs = model.apply(variables, batch["grid"], False, method=TwoStageDetector.forward)
+    rois = proposals_from_outputs(model.roi_source, outputs, batch["mask"], batch["sizes"])
+    pooled = pool_rois(model, features, rois["boxes"], batch["sizes"])
+    head = model.apply(variables, pooled, method=TwoStageDetector.classify)
+    return {"rois": rois["boxes"], "roi_scores": rois["scores"], "roi_valid": rois["valid"], "head": head}
+
+
+def detections(model: TwoStageDetector, stage: dict, *, refine: bool | None = None,
+               score_threshold: float | None = None):
+    """Final boxes from `stage_outputs` (`rcnn_postprocess.rcnn_detections` with the config's
+    test-time settings; ``refine`` / ``score_threshold`` override them)."""
+    s = model.second
+    return rcnn_postprocess.rcnn_detections(
+        stage["rois"], stage["roi_valid"], stage["head"],
+        score_threshold=s.score_threshold if score_threshold is None else score_threshold,
+        nms_iou=s.nms_iou, max_output=s.max_detections or s.num_rois,
+        refine=s.refine if refine is None else refine)
+
+
+def predict(model: TwoStageDetector, variables, batch):
+    """Final detections of a batch (inference mode): ``boxes`` (B, K, 7) voxels, ``scores``
+    (B, K) object probabilities, ``valid`` (B, K), with categories ``categories`` (B, K) in
+    1..K and ``category_scores``; also the RoIs' RPN scores of the kept boxes (``rpn_scores``)."""
+    stage = stage_outputs(model, variables, batch)
+    out = dict(detections(model, stage))
+    out["rpn_scores"] = jnp.take_along_axis(stage["roi_scores"], out["roi_indices"], axis=1)
+    return out
