@@ -25,6 +25,9 @@ def _method_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--checkpoint", default=None, metavar="CKPT",
                    help="training workdir (config.json + checkpoints/) or one "
                         "checkpoints/{best,latest}/<step> folder; default: the shipped model")
+    g.add_argument("--stage", choices=("auto", "rpn", "rescore", "refine"), default="auto",
+                   help="two-stage checkpoints: the RPN alone, or the second stage re-scoring or refining "
+                        "its RoIs (auto: as the checkpoint's config says; RPN checkpoints: rpn)")
     g.add_argument("--input-scale", type=float, default=None, metavar="S",
                    help="resample the grid by S before the model (default: to the checkpoint's training "
                         "max-res when the longest side differs by > 5%%; 1 disables)")
@@ -100,7 +103,7 @@ def make_method(args):
     from nerfrpn_jax.detect.inference import ModelMethod
     from nerfrpn_jax.train.trained_model import load_model
 
-    return ModelMethod(load_model(args.checkpoint), input_scale=args.input_scale)
+    return ModelMethod(load_model(args.checkpoint), input_scale=args.input_scale, stage=args.stage)
 
 
 def _fail(command: str, error: Exception) -> int:
@@ -127,6 +130,15 @@ def run_eval(args: argparse.Namespace) -> int:
     print(format_per_scene(metrics))
     print()
     print(format_table(metrics))
+    if "categories" in metrics:  # two-stage: per-category AP and the confusion table
+        from nerfrpn_jax.evaluation.categories import format_confusion
+
+        cat = metrics["categories"]
+        print(f"\nper-category ({cat['num_scenes']} labelled scenes): mAP@0.25 {cat['map_25']:.3f}, "
+              f"mAP@0.50 {cat['map_50']:.3f}")
+        for name, row in cat["ap_per_category"].items():
+            print(f"  {name:<14} GT {row['num_gt']:>4}  AP@0.25 {row['ap_25']:.3f}  AP@0.50 {row['ap_50']:.3f}")
+        print(format_confusion(cat["confusion"]))
     files.write_json(args.json, metrics)
     print(f"wrote {args.json}")
     return 0

@@ -26,6 +26,14 @@ per shape, so compile time is reported apart from run time):
 5. the valid boxes are mapped back to input voxels (centres and sizes divided by the
    resampling factor, theta unchanged).
 
+Two-stage models (`nerfrpn_jax.models.two_stage.TwoStageDetector`): ``stage`` picks the path.
+``"rpn"`` runs the RPN alone (steps 3-4 as above, the RPN's own post-processing); ``"refine"``
+(the default when the checkpoint's config refines) and ``"rescore"`` run step 3 as
+`two_stage.stage_outputs` (the RPN, its RoIs after the RoI NMS, RoI align, the second-stage
+head) and step 4 as `two_stage.detections` (object probability >= the score threshold, NMS
+0.1) on the refined or the unchanged RoIs; the boxes then carry a category name (the
+checkpoint's vocabulary), its probability and their RoI's RPN score.
+
 `ModelMethod.detect_field` samples a NeRF (`nerfrpn_jax.nerf.sampler.sample_grid`) and
 resamples it in ONE compiled graph (stage ``sampling``), then runs 2-5.
 """
@@ -42,6 +50,8 @@ import numpy as np
 from nerfrpn_jax.detect.proposals import Heatmap, Proposals
 from nerfrpn_jax.detect.resample import DEFAULT_TOLERANCE, Resampling, plan_resampling, resample_grid
 from nerfrpn_jax.detect.sources import FieldInput, GridInput
+
+STAGES = ("auto", "rpn", "rescore", "refine")
 
 if TYPE_CHECKING:
     from nerfrpn_jax.train.trained_model import LoadedModel
@@ -104,19 +114,45 @@ class ModelMethod:
     name = "model"
 
     def __init__(self, model: LoadedModel, *, input_scale: float | None = None,
-                 tolerance: float = DEFAULT_TOLERANCE):
+                 tolerance: float = DEFAULT_TOLERANCE, stage: str = "auto"):
         self.model = model
         self.input_scale = input_scale
         self.tolerance = tolerance
+        from nerfrpn_jax.models import two_stage
         from nerfrpn_jax.models.detector import proposals_from_outputs
 
         detector = model.detector
-        self._forward = lambda variables, grid: detector.apply(variables, grid, False)
-        self._post = lambda outputs, mask, sizes: (proposals_from_outputs(detector, outputs, mask, sizes),
-                                                   level0_objectness(detector, outputs, mask))
+        is_two_stage = isinstance(detector, two_stage.TwoStageDetector)
+        if stage not in STAGES:
+            raise ValueError(f"stage must be one of {', '.join(STAGES)}, found {stage!r}")
+        if stage == "auto":
+            stage = ("refine" if detector.second.refine else "rescore") if is_two_stage else "rpn"
+        if stage != "rpn" and not is_two_stage:
+            raise ValueError(f"--stage {stage} needs a two-stage checkpoint; {model.path} holds an RPN")
+        self.stage = stage
+        self.categories = tuple(detector.second.categories) if is_two_stage else ()
+        if stage == "rpn":
+            rpn = detector.rpn if is_two_stage else detector
+            self._forward = lambda variables, grid, mask, sizes: rpn.apply(variables, grid, False)
+            self._post = lambda outputs, mask, sizes: (proposals_from_outputs(rpn, outputs, mask, sizes),
+                                                       level0_objectness(rpn, outputs, mask))
+        else:
+            def forward(variables, grid, mask, sizes):
+                return two_stage.stage_outputs(detector, variables, {"grid": grid, "mask": mask, "sizes": sizes})
+
+            def post(stage_out, mask, sizes):
+                del sizes
+                dets = dict(two_stage.detections(detector, stage_out, refine=self.stage == "refine"))
+                dets["rpn_scores"] = jnp.take_along_axis(stage_out["roi_scores"], dets["roi_indices"], axis=1)
+                return dets, level0_objectness(detector.rpn, stage_out["rpn_outputs"], mask)
+
+            self._forward, self._post = forward, post
 
     @property
     def score_kind(self) -> str:
+        if self.stage != "rpn":
+            return ("softmax object probability of the second stage on "
+                    + ("refined RoIs" if self.stage == "refine" else "the RPN's RoIs (re-scored)"))
         if self.model.detector.config.head == "anchor":
             return "sigmoid(objectness logit)"
         return "sqrt(sigmoid(cls) * sigmoid(centerness))"
@@ -126,7 +162,8 @@ class ModelMethod:
                                scale=self.input_scale)
 
     def describe(self) -> dict:
-        return {"method": self.name, **self.model.describe(),
+        return {"method": self.name, **self.model.describe(), "stage": self.stage,
+                "categories": list(self.categories),
                 "input_scale": self.input_scale, "resample_tolerance": self.tolerance}
 
     def detect(self, item: GridInput) -> Proposals:
@@ -159,20 +196,28 @@ class ModelMethod:
 
     def _detect_resampled(self, grid, plan: Resampling, frame, timings: dict) -> Proposals:
         padded, mask = _pad(grid, max(self.model.detector.strides), self.model.trained_max_res)
-        config = self.model.detector.config
-        outputs, timings["backbone_head"], timings["backbone_head_compile"] = _run_stage(
-            ("forward", config), self._forward, self.model.variables, padded)
+        detector = self.model.detector
+        config = (detector.config, getattr(detector, "second", None), self.stage)
         sizes = jnp.asarray(plan.valid_size, jnp.float32)[None]
+        outputs, timings["backbone_head"], timings["backbone_head_compile"] = _run_stage(
+            ("forward", config), self._forward, self.model.variables, padded, mask, sizes)
         (props, heat), timings["postprocess"], timings["postprocess_compile"] = _run_stage(
             ("postprocess", config), self._post, outputs, mask, sizes)
         valid = np.asarray(props["valid"][0])
         boxes = plan.boxes_to_input(np.asarray(props["boxes"][0])[valid])
         scores = np.asarray(props["scores"][0])[valid]
         order = np.argsort(-scores, kind="stable")
+        extras = {}
+        if self.stage != "rpn":
+            extras["rpn_scores"] = np.asarray(props["rpn_scores"][0])[valid][order]
+            if self.categories:
+                ids = np.asarray(props["categories"][0])[valid][order]
+                extras["categories"] = [self.categories[i - 1] for i in ids]
+                extras["category_scores"] = np.asarray(props["category_scores"][0])[valid][order]
         stride = self.model.detector.strides[0]
         heatmap = Heatmap(np.asarray(heat[0]), stride / plan.scale,
                           f"level-0 objectness (sigmoid of the logit), stride {stride}")
         info = {**self.describe(), "resample_scale": plan.scale, "resampled_shape": list(plan.output_shape),
                 "padded_shape": list(padded.shape[1:4])}
         return Proposals(boxes[order], scores[order], frame, self.name, self.score_kind, heatmap, timings,
-                         info)
+                         info, **extras)

@@ -14,6 +14,11 @@ Files written by `save_proposals` (each atomically, through `nerfrpn_jax.files`)
   when the grid's x and y voxel sizes differ, so yawed boxes have no world form),
   ``scores`` (N,), ``bbox_min``, ``bbox_max`` (3,) float64 metres, ``resolution`` (3,)
   int64, ``method`` (str).
+
+Two-stage detections also carry per box its ``category`` name and ``category_score`` and the
+RPN score of the RoI it came from (``rpn_score``; ``score`` is then the second stage's object
+probability): in each proposal of the JSON and as ``categories`` (N,) str, ``category_scores``
+and ``rpn_scores`` (N,) float32 in the npz.
 """
 
 from __future__ import annotations
@@ -60,6 +65,9 @@ class Proposals:
       heatmap: the top-down score map, or None.
       timings: seconds per stage (e.g. "sampling", "backbone_head", "postprocess").
       info: JSON-serialisable facts about the run (checkpoint, resampling, options).
+      categories: (N,) category names (two-stage models with categories), or None.
+      category_scores: (N,) float32 probabilities of those categories, or None.
+      rpn_scores: (N,) float32 RPN scores of the boxes' RoIs (two-stage models), or None.
     """
 
     boxes: np.ndarray
@@ -70,12 +78,24 @@ class Proposals:
     heatmap: Heatmap | None = None
     timings: dict = dataclasses.field(default_factory=dict)
     info: dict = dataclasses.field(default_factory=dict)
+    categories: list | None = None
+    category_scores: np.ndarray | None = None
+    rpn_scores: np.ndarray | None = None
 
     def __post_init__(self):
         self.boxes = np.asarray(self.boxes, np.float32).reshape(-1, BOX_DIM)
         self.scores = np.asarray(self.scores, np.float32).reshape(-1)
         if len(self.boxes) != len(self.scores):
             raise ValueError(f"Proposals: {len(self.boxes)} boxes but {len(self.scores)} scores")
+        if self.categories is not None:
+            self.categories = [str(c) for c in self.categories]
+        for key in ("category_scores", "rpn_scores"):
+            if getattr(self, key) is not None:
+                setattr(self, key, np.asarray(getattr(self, key), np.float32).reshape(-1))
+        for key in ("categories", "category_scores", "rpn_scores"):
+            value = getattr(self, key)
+            if value is not None and len(value) != len(self.scores):
+                raise ValueError(f"Proposals: {len(value)} {key} for {len(self.scores)} boxes")
 
     def __len__(self) -> int:
         return len(self.scores)
@@ -88,7 +108,23 @@ class Proposals:
 
     def top(self, k: int) -> "Proposals":
         """The ``k`` best proposals (same frame, heatmap, timings and info)."""
-        return dataclasses.replace(self, boxes=self.boxes[:k], scores=self.scores[:k])
+        def cut(v):
+            return None if v is None else v[:k]
+
+        return dataclasses.replace(self, boxes=self.boxes[:k], scores=self.scores[:k],
+                                   categories=cut(self.categories),
+                                   category_scores=cut(self.category_scores), rpn_scores=cut(self.rpn_scores))
+
+    def box_extras(self, i: int) -> dict:
+        """The two-stage fields of box ``i`` (empty for an RPN)."""
+        out = {}
+        if self.categories is not None:
+            out["category"] = self.categories[i]
+        if self.category_scores is not None:
+            out["category_score"] = float(self.category_scores[i])
+        if self.rpn_scores is not None:
+            out["rpn_score"] = float(self.rpn_scores[i])
+        return out
 
 
 def frame_dict(frame: GridFrame) -> dict:
@@ -129,14 +165,19 @@ def save_proposals(out_dir, proposals: Proposals, *, name: str = "",
         "info": proposals.info,
         **(extra or {}),
         "proposals": [
-            {"rank": i, "score": float(s), "voxel": b.tolist(), "world": files.json_value(w.tolist())}
+            {"rank": i, "score": float(s), **proposals.box_extras(i), "voxel": b.tolist(),
+             "world": files.json_value(w.tolist())}
             for i, (s, b, w) in enumerate(zip(proposals.scores, proposals.boxes, world))
         ],
     }
     paths = {"json": files.write_json(out_dir / JSON_FILE, record)}
+    two_stage = {k: (np.asarray(v) if k != "categories" else np.asarray(v, str))
+                 for k in ("categories", "category_scores", "rpn_scores")
+                 if (v := getattr(proposals, k)) is not None}
     paths["npz"] = files.save_npz(
         out_dir / NPZ_FILE,
         dict(
+            **two_stage,
             boxes_voxel=proposals.boxes,
             boxes_world=world,
             scores=proposals.scores,

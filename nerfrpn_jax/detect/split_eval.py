@@ -70,7 +70,10 @@ def evaluate_method_on_split(
     if not names:
         raise ValueError(f"{split_file}: split {split!r} lists no scenes")
 
+    vocabulary = tuple(getattr(method, "categories", ()) or ())
+    ids = {name: i + 1 for i, name in enumerate(vocabulary)}
     pred_boxes, pred_scores, gt_boxes, per_scene = [], [], [], []
+    labelled = []  # (scores, predicted ids, GT ids, boxes, GT boxes) of scenes with labels
     bar = tqdm(names, desc=f"eval {split}", unit="scene", disable=not progress, dynamic_ncols=True)
     for name in bar:
         t0 = time.perf_counter()
@@ -79,6 +82,14 @@ def evaluate_method_on_split(
         item = GridInput(scene.name, scene.grid(), scene.frame, scene.density_mode, scene.boxes,
                          str(Path(data_root) / "features" / f"{name}.npz"))
         proposals = method.detect(item)
+        if vocabulary and proposals.categories is not None and scene.categories is not None:
+            unknown = sorted(set(scene.categories) - set(ids))
+            if unknown:
+                raise ValueError(f"scene {name}: categories {unknown} are not in the model's vocabulary "
+                                 f"{list(vocabulary)}")
+            labelled.append((proposals.scores, np.array([ids[c] for c in proposals.categories], np.int64),
+                             np.array([ids[c] for c in scene.categories], np.int64), proposals.boxes,
+                             scene.boxes))
         pred_boxes.append(proposals.boxes)
         pred_scores.append(proposals.scores)
         gt_boxes.append(scene.boxes)
@@ -99,6 +110,8 @@ def evaluate_method_on_split(
         tag = threshold_tag(t)
         for row, value in zip(per_scene, metrics[f"per_scene_recall_{tag}"]):
             row[f"recall_{tag}"] = value
+    if labelled:
+        metrics["categories"] = _category_metrics(labelled, vocabulary, metrics["iou_thresholds"])
     seconds = np.array([row["seconds"] for row in per_scene])
     compile_s = sum(v for row in per_scene for k, v in row["timings_s"].items() if k.endswith("_compile"))
     stages = sorted({k for row in per_scene for k in row["timings_s"] if not k.endswith("_compile")})
@@ -119,6 +132,18 @@ def evaluate_method_on_split(
         },
     )
     return metrics
+
+
+def _category_metrics(labelled, vocabulary, thresholds) -> dict:
+    from nerfrpn_jax.evaluation import blocked_rotated_iou_3d
+    from nerfrpn_jax.evaluation.categories import category_metrics
+
+    ious = [blocked_rotated_iou_3d(b, g) if len(b) and len(g) else np.zeros((len(b), len(g)))
+            for _, _, _, b, g in labelled]
+    out = category_metrics([s for s, *_ in labelled], [p for _, p, *_ in labelled],
+                           [g for _, _, g, *_ in labelled], ious, vocabulary, thresholds=thresholds)
+    out["num_scenes"] = len(labelled)
+    return out
 
 
 def format_per_scene(metrics: dict) -> str:

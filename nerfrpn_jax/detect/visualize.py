@@ -2,7 +2,8 @@
 
 * `plot_top_down`: PNG of the grid seen from above (mean alpha over z, x right, y up, in
   voxels) with the best proposals as rotated rectangles (colour = rank) and, when given,
-  the ground-truth boxes in another colour;
+  the ground-truth boxes in another colour; two-stage boxes are labelled with their category
+  and object probability;
 * `plot_heatmap`: PNG of a `Heatmap` (max over z of a per-location score);
 * `export_boxes`: the proposals as translucent box meshes in WORLD coordinates (metres):
   ``.ply`` (faces with RGBA colours) or ``.glb`` (boxes, their edges as lines, and, when
@@ -96,6 +97,11 @@ def plot_top_down(
         _draw_boxes(ax, gt_boxes, [GT_COLOUR] * len(gt_boxes), 2.0)
         handles.append(Line2D([], [], color=GT_COLOUR, lw=2, label=f"ground truth ({len(gt_boxes)})"))
     _draw_boxes(ax, shown.boxes, colours, 1.3, "--")
+    if shown.categories is not None:  # two-stage boxes: category and object probability
+        for box, name, score, colour in zip(shown.boxes, shown.categories, shown.scores, colours):
+            ax.text(float(box[0]), float(box[1]), f"{name} {score:.2f}", color=colour, fontsize=6,
+                    ha="center", va="center", clip_on=True,
+                    bbox=dict(facecolor="black", alpha=0.4, pad=0.5, linewidth=0))
     handles.append(Line2D([], [], color=cmap(0.0), lw=1.3, ls="--",
                           label=f"top {len(shown)} of {len(proposals)} proposals ({proposals.method})"))
     ax.legend(handles=handles, loc="upper right", fontsize=8, framealpha=0.8)

@@ -250,13 +250,15 @@ def loss_fn(model: TwoStageDetector, params, state, batch, key, *, train: bool =
 
 def stage_outputs(model: TwoStageDetector, variables, batch):
     """Inference up to the second-stage head: ``rois`` (B, N, 7), ``roi_scores`` (B, N) RPN
-    scores, ``roi_valid`` (B, N) and ``head`` (`RCNNHead` outputs on the RoIs), from
+    scores, ``roi_valid`` (B, N), ``head`` (`RCNNHead` outputs on the RoIs) and
+    ``rpn_outputs`` (the RPN head's raw outputs), from
     ``batch["grid"]``, ``batch["mask"]`` and ``batch["sizes"]`` (B, 3)."""
     features, outputs = model.apply(variables, batch["grid"], False, method=TwoStageDetector.forward)
     rois = proposals_from_outputs(model.roi_source, outputs, batch["mask"], batch["sizes"])
     pooled = pool_rois(model, features, rois["boxes"], batch["sizes"])
     head = model.apply(variables, pooled, method=TwoStageDetector.classify)
-    return {"rois": rois["boxes"], "roi_scores": rois["scores"], "roi_valid": rois["valid"], "head": head}
+    return {"rois": rois["boxes"], "roi_scores": rois["scores"], "roi_valid": rois["valid"], "head": head,
+            "rpn_outputs": outputs}
 
 
 def detections(model: TwoStageDetector, stage: dict, *, refine: bool | None = None,

@@ -40,7 +40,9 @@ class LoadedModel:
     """A detector with its trained variables.
 
     Attributes:
-      detector: the `nerfrpn_jax.models.detector.Detector` module.
+      detector: the `nerfrpn_jax.models.detector.Detector` module, or a
+        `nerfrpn_jax.models.two_stage.TwoStageDetector` (its config records the category
+        vocabulary, ``rcnn.categories``, with the checkpoint).
       variables: {"params": ..., **model_state} (jnp arrays).
       config: the training config (ml_collections ConfigDict).
       trained_max_res: voxels on the longest side of the training grids.
@@ -73,7 +75,15 @@ class LoadedModel:
             "trained_max_res": self.trained_max_res,
             "nms_iou": float(self.detector.config.nms_iou),
             "post_nms_top_k": int(self.detector.config.post_nms_top_k),
+            "two_stage": self.categories is not None,
+            **({"categories": list(self.categories)} if self.categories else {}),
         }
+
+    @property
+    def categories(self) -> tuple[str, ...] | None:
+        """The two-stage vocabulary (category ids 1..K), () without categories, None for an RPN."""
+        second = getattr(self.detector, "second", None)
+        return None if second is None else tuple(second.categories)
 
 
 def build_from_config(config):
