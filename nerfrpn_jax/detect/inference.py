@@ -199,8 +199,9 @@ class ModelMethod:
         detector = self.model.detector
         config = (detector.config, getattr(detector, "second", None), self.stage)
         sizes = jnp.asarray(plan.valid_size, jnp.float32)[None]
+        forward_key = ("forward", *config[:2], self.stage == "rpn")  # rescore / refine share it
         outputs, timings["backbone_head"], timings["backbone_head_compile"] = _run_stage(
-            ("forward", config), self._forward, self.model.variables, padded, mask, sizes)
+            forward_key, self._forward, self.model.variables, padded, mask, sizes)
         (props, heat), timings["postprocess"], timings["postprocess_compile"] = _run_stage(
             ("postprocess", config), self._post, outputs, mask, sizes)
         valid = np.asarray(props["valid"][0])
