@@ -38,10 +38,22 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from nerfrpn_jax.models import anchor_head, anchors, fcos_head, rcnn_losses, rcnn_postprocess
-from nerfrpn_jax.models import rcnn_targets, roi_align
+from nerfrpn_jax.models import (
+    anchor_head,
+    anchors,
+    fcos_head,
+    rcnn_losses,
+    rcnn_postprocess,
+    rcnn_targets,
+    roi_align,
+)
 from nerfrpn_jax.models.backbones import FeatureExtractor
-from nerfrpn_jax.models.detector import Detector, DetectorConfig, head_loss, proposals_from_outputs
+from nerfrpn_jax.models.detector import (
+    Detector,
+    DetectorConfig,
+    head_loss,
+    proposals_from_outputs,
+)
 from nerfrpn_jax.models.rcnn_head import RCNNHead
 
 PAPER_NUM_ROIS = 2500

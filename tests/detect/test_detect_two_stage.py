@@ -10,8 +10,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
 from detect_helpers import rasterise, room
+
 from nerfrpn_jax.cli import main
 from nerfrpn_jax.data.layout import save_scene, save_split
 from nerfrpn_jax.testing import random_model

@@ -9,8 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
-
 from conftest import tiny_config
+
 from nerfrpn_jax.data.layout import load_scene
 from nerfrpn_jax.data.synth import CATEGORIES
 from nerfrpn_jax.testing import random_model
@@ -39,7 +39,7 @@ def setup(synth_root):
 
 
 def test_batches_carry_the_category_ids_of_the_labels_files(synth_root, setup):
-    config, names, batch, *_ = setup
+    _, names, batch, *_ = setup
     labels, mask = batch.arrays["labels"][0], batch.arrays["box_mask"][0]
     for i, name in enumerate(names[:2]):
         scene = load_scene(synth_root, name)
@@ -85,7 +85,7 @@ def test_frozen_rpn_step_trains_only_the_second_stage(setup):
 
 
 def test_warm_start_from_an_rpn_keeps_the_second_stage_initialisation(setup, monkeypatch):
-    config, _, _, params, model_state = setup
+    _, _, _, params, model_state = setup
     rpn = type("Loaded", (), {})()  # an RPN checkpoint: the same variables without "rcnn"
     rpn.variables = {"params": {k: v for k, v in params.items() if k != "rcnn"}, **model_state}
     rpn.path, rpn.kind, rpn.step = "rpn_ckpt", "best", 7

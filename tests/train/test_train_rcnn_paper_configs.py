@@ -7,15 +7,15 @@ from __future__ import annotations
 import jax
 import numpy as np
 import pytest
-
 from conftest import REPO
+from test_train_paper_configs import EXTRACTOR, HEAD
+
 from nerfrpn_jax.models.parameters import count_parameters
 from nerfrpn_jax.train import optim
 from nerfrpn_jax.train import step as step_lib
 from nerfrpn_jax.train.config_utils import load_config
 from nerfrpn_jax.train.model import build_trainable, trainable_mask
 from nerfrpn_jax.train.state import create_train_state
-from test_train_paper_configs import EXTRACTOR, HEAD
 
 SIZE = 64
 # 2 x (conv 3^3, 256 -> 256, with bias) + objectness (27 * 256 -> 2) + deltas (27 * 256 -> 7)
