@@ -26,8 +26,17 @@ per shape, so compile time is reported apart from run time):
 5. the valid boxes are mapped back to input voxels (centres and sizes divided by the
    resampling factor, theta unchanged).
 
-`ModelMethod.detect_field` samples a NeRF and runs 1-5 in ONE compiled program
-(`nerfrpn_jax.pipeline.graph`, stage ``one_graph``).
+Two-stage models (`nerfrpn_jax.models.two_stage.TwoStageDetector`): ``stage`` picks the path.
+``"rpn"`` runs the RPN alone (steps 3-4 as above, the RPN's own post-processing); ``"refine"``
+(the default when the checkpoint's config refines) and ``"rescore"`` run step 3 as
+`two_stage.stage_outputs` (the RPN, its RoIs after the RoI NMS, RoI align, the second-stage
+head) and step 4 as `two_stage.detections` (object probability >= the score threshold, NMS
+0.1) on the refined or the unchanged RoIs; the boxes then carry a category name (the
+checkpoint's vocabulary), its probability and their RoI's RPN score.
+
+`ModelMethod.detect_field` samples a NeRF and, for the RPN path, runs 1-5 in ONE compiled
+program (`nerfrpn_jax.pipeline.graph`, stage ``one_graph``); with a second stage it samples in
+one program (stage ``sampling``) and runs the stages on the sampled grid as above.
 """
 
 from __future__ import annotations
@@ -42,6 +51,8 @@ import numpy as np
 from nerfrpn_jax.detect.proposals import Heatmap, Proposals
 from nerfrpn_jax.pipeline.resample import DEFAULT_TOLERANCE, Resampling, plan_resampling, resample_grid
 from nerfrpn_jax.detect.sources import FieldInput, GridInput
+
+STAGES = ("auto", "rpn", "rescore", "refine")
 
 if TYPE_CHECKING:
     from nerfrpn_jax.train.trained_model import LoadedModel
@@ -104,19 +115,45 @@ class ModelMethod:
     name = "model"
 
     def __init__(self, model: LoadedModel, *, input_scale: float | None = None,
-                 tolerance: float = DEFAULT_TOLERANCE):
+                 tolerance: float = DEFAULT_TOLERANCE, stage: str = "auto"):
         self.model = model
         self.input_scale = input_scale
         self.tolerance = tolerance
+        from nerfrpn_jax.models import two_stage
         from nerfrpn_jax.models.detector import proposals_from_outputs
 
         detector = model.detector
-        self._forward = lambda variables, grid: detector.apply(variables, grid, False)
-        self._post = lambda outputs, mask, sizes: (proposals_from_outputs(detector, outputs, mask, sizes),
-                                                   level0_objectness(detector, outputs, mask))
+        is_two_stage = isinstance(detector, two_stage.TwoStageDetector)
+        if stage not in STAGES:
+            raise ValueError(f"stage must be one of {', '.join(STAGES)}, found {stage!r}")
+        if stage == "auto":
+            stage = ("refine" if detector.second.refine else "rescore") if is_two_stage else "rpn"
+        if stage != "rpn" and not is_two_stage:
+            raise ValueError(f"--stage {stage} needs a two-stage checkpoint; {model.path} holds an RPN")
+        self.stage = stage
+        self.categories = tuple(detector.second.categories) if is_two_stage else ()
+        if stage == "rpn":
+            rpn = detector.rpn if is_two_stage else detector
+            self._forward = lambda variables, grid, mask, sizes: rpn.apply(variables, grid, False)
+            self._post = lambda outputs, mask, sizes: (proposals_from_outputs(rpn, outputs, mask, sizes),
+                                                       level0_objectness(rpn, outputs, mask))
+        else:
+            def forward(variables, grid, mask, sizes):
+                return two_stage.stage_outputs(detector, variables, {"grid": grid, "mask": mask, "sizes": sizes})
+
+            def post(stage_out, mask, sizes):
+                del sizes
+                dets = dict(two_stage.detections(detector, stage_out, refine=self.stage == "refine"))
+                dets["rpn_scores"] = jnp.take_along_axis(stage_out["roi_scores"], dets["roi_indices"], axis=1)
+                return dets, level0_objectness(detector.rpn, stage_out["rpn_outputs"], mask)
+
+            self._forward, self._post = forward, post
 
     @property
     def score_kind(self) -> str:
+        if self.stage != "rpn":
+            return ("softmax object probability of the second stage on "
+                    + ("refined RoIs" if self.stage == "refine" else "the RPN's RoIs (re-scored)"))
         if self.model.detector.config.head == "anchor":
             return "sigmoid(objectness logit)"
         return "sqrt(sigmoid(cls) * sigmoid(centerness))"
@@ -126,7 +163,8 @@ class ModelMethod:
                                scale=self.input_scale)
 
     def describe(self) -> dict:
-        return {"method": self.name, **self.model.describe(),
+        return {"method": self.name, **self.model.describe(), "stage": self.stage,
+                "categories": list(self.categories),
                 "input_scale": self.input_scale, "resample_tolerance": self.tolerance}
 
     def detect(self, item: GridInput) -> Proposals:
@@ -148,14 +186,23 @@ class ModelMethod:
                                tolerance=self.tolerance, input_scale=self.input_scale)
 
     def detect_field(self, field: FieldInput) -> tuple[GridInput, Proposals]:
-        """Samples the field and detects in ONE compiled program (`nerfrpn_jax.pipeline.graph`;
-        stage ``one_graph``: sampling, resampling, padding, network, post-processing)."""
+        """Samples the field and detects: the RPN path in ONE compiled program
+        (`nerfrpn_jax.pipeline.graph`; stage ``one_graph``: sampling, resampling, padding,
+        network, post-processing), a second stage on the grid sampled in one program."""
         from nerfrpn_jax.pipeline import graph
 
-        detector = self.model.detector
+        detector = getattr(self.model.detector, "rpn", self.model.detector)  # the RPN of a two-stage model
         plan = self.field_plan(field)
-        heat = lambda outputs, mask: level0_objectness(detector, outputs, mask)  # noqa: E731
         timings = {}
+        if self.stage != "rpn":
+            grid, timings["sampling"], timings["sampling_compile"] = _run_stage(
+                ("sampling", plan), lambda p: graph.sample_for_detector(p, plan)[0], field.params)
+            item = GridInput(field.name, np.asarray(grid, np.float32), field.frame, "alpha", field.gt_boxes,
+                             field.source)
+            proposals = self.detect(item)
+            proposals.timings = {**timings, **proposals.timings}
+            return item, proposals
+        heat = lambda outputs, mask: level0_objectness(detector, outputs, mask)  # noqa: E731
         out, timings["one_graph"], timings["one_graph_compile"] = _run_stage(
             ("one_graph", plan, detector.config),
             lambda p, v: graph.field_to_proposals(p, v, detector, plan, extras=heat), field.params,
@@ -174,20 +221,29 @@ class ModelMethod:
 
     def _detect_resampled(self, grid, plan: Resampling, frame, timings: dict) -> Proposals:
         padded, mask = _pad(grid, max(self.model.detector.strides), self.model.trained_max_res)
-        config = self.model.detector.config
-        outputs, timings["backbone_head"], timings["backbone_head_compile"] = _run_stage(
-            ("forward", config), self._forward, self.model.variables, padded)
+        detector = self.model.detector
+        config = (detector.config, getattr(detector, "second", None), self.stage)
         sizes = jnp.asarray(plan.valid_size, jnp.float32)[None]
+        forward_key = ("forward", *config[:2], self.stage == "rpn")  # rescore / refine share it
+        outputs, timings["backbone_head"], timings["backbone_head_compile"] = _run_stage(
+            forward_key, self._forward, self.model.variables, padded, mask, sizes)
         (props, heat), timings["postprocess"], timings["postprocess_compile"] = _run_stage(
             ("postprocess", config), self._post, outputs, mask, sizes)
         valid = np.asarray(props["valid"][0])
         boxes = plan.boxes_to_input(np.asarray(props["boxes"][0])[valid])
         scores = np.asarray(props["scores"][0])[valid]
         order = np.argsort(-scores, kind="stable")
+        extras = {}
+        if self.stage != "rpn":
+            extras["rpn_scores"] = np.asarray(props["rpn_scores"][0])[valid][order]
+            if self.categories:
+                ids = np.asarray(props["categories"][0])[valid][order]
+                extras["categories"] = [self.categories[i - 1] for i in ids]
+                extras["category_scores"] = np.asarray(props["category_scores"][0])[valid][order]
         stride = self.model.detector.strides[0]
         heatmap = Heatmap(np.asarray(heat[0]), stride / plan.scale,
                           f"level-0 objectness (sigmoid of the logit), stride {stride}")
         info = {**self.describe(), "resample_scale": plan.scale, "resampled_shape": list(plan.output_shape),
                 "padded_shape": list(padded.shape[1:4])}
         return Proposals(boxes[order], scores[order], frame, self.name, self.score_kind, heatmap, timings,
-                         info)
+                         info, **extras)
