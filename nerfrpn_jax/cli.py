@@ -17,10 +17,13 @@ Errors and exit statuses (the README's "Errors and exit codes"):
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import importlib.util
 import os
+import signal
 import sys
+import threading
 
 from nerfrpn_jax.errors import EXIT_INTERRUPTED, EXIT_USER_ERROR, NerfRpnError
 
@@ -99,39 +102,82 @@ def _command_name(parser: argparse.ArgumentParser, argv: list[str]) -> str:
     return parser.prog
 
 
+def _leading_words(argv: list[str], n: int = 2) -> list[str]:
+    """The first ``n`` words of ``argv`` before any option (the likely sub-command names)."""
+    words = []
+    for token in argv[:n]:
+        if token.startswith("-"):
+            break
+        words.append(token)
+    return words
+
+
 def _os_error_message(error: OSError) -> str:
     where = " -> ".join(str(f) for f in (error.filename, error.filename2) if f is not None)
     reason = error.strerror or str(error)
     return f"{where}: {reason}" if where else reason
 
 
+# After Ctrl-C, the process exits within this many seconds even if the KeyboardInterrupt is
+# swallowed (Python drops exceptions raised inside garbage-collector callbacks, which XLA's
+# compilation triggers) or the main thread is busy in native code.
+INTERRUPT_GRACE_S = 5.0
+
+
+def _exit_interrupted(command: str) -> None:
+    print(f"{command}: interrupted", file=sys.stderr)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    # No interpreter teardown: XLA's threads may still be compiling, and tearing the
+    # runtime down under them crashed (exit 139). Outputs are atomic, so nothing is lost.
+    os._exit(EXIT_INTERRUPTED)
+
+
+@contextlib.contextmanager
+def _interruptible(command: list[str]):
+    """SIGINT raises KeyboardInterrupt as usual and also arms a timer that ends the process
+    (exit 130, one line) if the interrupt has not ended it within `INTERRUPT_GRACE_S`."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def on_sigint(signum, frame):
+        timer = threading.Timer(INTERRUPT_GRACE_S, _exit_interrupted, args=(command[0],))
+        timer.daemon = True
+        timer.start()
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGINT, on_sigint)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     debug = os.environ.get("NERFRPN_DEBUG", "") not in ("", "0")
-    command = "nerfrpn"
+    # A list, so that the interrupt timer sees the name; refined once the parser is built.
+    command = [" ".join(["nerfrpn", *_leading_words(argv)])]
     try:
-        parser = build_parser()
-        command = _command_name(parser, argv)
-        args = parser.parse_args(argv)
-        debug = debug or args.debug
-        return int(args.func(args) or 0)
+        with _interruptible(command):
+            parser = build_parser()
+            command[0] = _command_name(parser, argv)
+            args = parser.parse_args(argv)
+            debug = debug or args.debug
+            return int(args.func(args) or 0)
     except NerfRpnError as e:
         if debug:
             raise
-        print(f"{command}: {e}", file=sys.stderr)
+        print(f"{command[0]}: {e}", file=sys.stderr)
         return e.exit_code
     except OSError as e:  # a named file that cannot be read or written: the user can fix it
         if debug or e.filename is None:
             raise
-        print(f"{command}: {_os_error_message(e)}", file=sys.stderr)
+        print(f"{command[0]}: {_os_error_message(e)}", file=sys.stderr)
         return EXIT_USER_ERROR
     except KeyboardInterrupt:
-        print(f"{command}: interrupted", file=sys.stderr)
-        sys.stdout.flush()
-        sys.stderr.flush()
-        # No interpreter teardown: XLA's threads may still be compiling, and tearing the
-        # runtime down under them crashed (exit 139). Outputs are atomic, so nothing is lost.
-        os._exit(EXIT_INTERRUPTED)
+        _exit_interrupted(command[0])
 
 
 if __name__ == "__main__":

@@ -28,7 +28,6 @@ so huge inputs give alpha = 1 with no overflow, warning or inf.
 
 from __future__ import annotations
 
-import jax.numpy as jnp
 import numpy as np
 
 DENSITY_MODES = ("alpha", "ngp_exp", "relu", "sigma")
@@ -117,6 +116,8 @@ def density_to_alpha_jnp(values, mode: str, *, delta: float = 0.01):
     Out-of-range inputs are clipped instead of rejected: alpha to [0, 1], sigma to >= 0.
     Shapes: any -> same, dtype float32 unless ``values`` is float64 with x64 enabled.
     """
+    import jax.numpy as jnp  # here, so that the CLI's parsers (which list DENSITY_MODES) load no jax
+
     check_density_mode(mode)
     values = jnp.asarray(values)
     if not jnp.issubdtype(values.dtype, jnp.floating):
