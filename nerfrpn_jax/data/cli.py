@@ -3,6 +3,7 @@
   nerfrpn data synth --out OUT --num-scenes N --seed S --max-res R [--images] [--preview] [--corrupt SPEC]
   nerfrpn data validate --root DIR --split-file F [--density MODE]
   nerfrpn data merge --out OUT --source DIR[,prefix=P][,split=S][,repeat=K] [--source ...] [--copy]
+  nerfrpn data build --out ROOT --num-scenes N --seed S [--max-res R]   (registered by nerf/cli.py)
 
 Heavy imports (numpy, jax, trimesh) happen inside the run functions.
 """
@@ -20,6 +21,8 @@ def register(subparsers) -> None:
     )
     sub = parser.add_subparsers(dest="data_command", metavar="SUBCOMMAND")
     sub.required = True
+    # Groups above data add their subcommands here (`nerfrpn_jax.nerf.cli` adds `build`).
+    parser.subcommands = sub
 
     synth = sub.add_parser(
         "synth",

@@ -2,10 +2,15 @@
 import / export instant-ngp snapshots.
 
   nerfrpn nerf fit --data SCENE_DIR --out RUN_DIR [--steps N]
+  nerfrpn nerf fit-many --data DIR --out RUNS [--scenes-per-step K] [--steps N]
+                        [--sample-to DATASET_ROOT [--bbox-from ROOT]]
   nerfrpn nerf render --run RUN_DIR --out view.png [--frame K]
   nerfrpn nerf sample --run RUN_DIR --out FEATURES.npz [--max-res R] [--bbox-from FEATURES.npz]
   nerfrpn nerf import-ngp SNAPSHOT(.msgpack|.ingp) --out FEATURES.npz [--max-res R]
   nerfrpn nerf export-ngp --run RUN_DIR --out SNAPSHOT(.ingp|.msgpack) [--padding 16|8]
+
+This module also registers ``nerfrpn data build`` (`nerfrpn_jax.nerf.build_dataset`) under the
+``data`` group: the pipeline fits fields, so its code sits above nerf, not in data.
 
 Heavy imports (jax, the field code) happen inside the run functions.
 """
@@ -43,6 +48,40 @@ def register(subparsers) -> None:
     fit.add_argument("--no-depth", action="store_true", help="ignore depth files")
     fit.add_argument("--quiet", action="store_true", help="no progress bar")
     fit.set_defaults(func=run_fit)
+
+    many = sub.add_parser(
+        "fit-many", help="fit one field per scene folder, many scenes per step, resumably",
+        description="Fit every scene folder of DIR (each with transforms.json) into RUNS/<scene> (the run "
+                    "folder of `nerf fit`, written whole when the scene finishes), K scenes per device in one "
+                    "vmapped step over all local devices (and processes: each takes its share of scenes). "
+                    "A restart skips finished scenes and resumes the interrupted group from its last "
+                    "checkpoint; RUNS/summary.json lists every scene. Scenes are grouped by the compiled "
+                    "step's shape (hash grid from the image size, depth or not); view counts may differ.",
+    )
+    many.add_argument("--data", required=True, help="folder of scene folders")
+    many.add_argument("--out", required=True, help="folder of run folders (RUNS)")
+    many.add_argument("--scenes-per-step", type=int, default=4, help="scenes per device in one step (K)")
+    many.add_argument("--steps", type=int, default=None, help="training steps (default from TrainConfig)")
+    many.add_argument("--batch-rays", type=int, default=None, help="rays per step and scene")
+    many.add_argument("--samples-per-ray", type=int, default=None, help="field evaluations per ray")
+    many.add_argument("--seed", type=int, default=0, help="seed (default 0)")
+    many.add_argument("--holdout-every", type=int, default=None,
+                      help="hold out every n-th frame of a single transforms.json (0: none)")
+    many.add_argument("--checkpoint-every", type=int, default=None, help="steps between checkpoints")
+    many.add_argument("--max-attempts", type=int, default=2,
+                      help="fits of a diverging scene (seed, seed + 1, ...) before it is skipped")
+    many.add_argument("--no-depth", action="store_true", help="ignore depth files")
+    many.add_argument("--sample-to", default=None, metavar="DATASET_ROOT",
+                      help="also sample each fitted scene's grid into this dataset (released layout)")
+    many.add_argument("--bbox-from", default=None, metavar="ROOT",
+                      help="dataset root whose scenes' box, resolution, boxes, labels and split to reuse")
+    many.add_argument("--max-res", type=int, default=160,
+                      help="voxels along the longest side when sampling without --bbox-from")
+    many.add_argument("--quiet", action="store_true", help="no progress bar")
+    from nerfrpn_jax import distributed
+
+    distributed.add_flags(many)
+    many.set_defaults(func=run_fit_many)
 
     rend = sub.add_parser(
         "render", help="render one camera of a run to a PNG",
@@ -97,6 +136,33 @@ def register(subparsers) -> None:
     exp.set_defaults(func=run_export)
 
 
+    data = subparsers.choices.get("data")
+    if data is not None and getattr(data, "subcommands", None) is not None:
+        _register_build(data.subcommands)
+
+
+def _register_build(sub) -> None:
+    build = sub.add_parser(
+        "build", help="make a NeRF-sampled dataset from nothing: synth, fit-many, sample, merge",
+        description="Generate rooms with renders (ROOT/synth, as `data synth --images`), fit one field per "
+                    "room (ROOT/runs, as `nerf fit-many`), sample each field on its oracle grid "
+                    "(ROOT/nerf, as `--sample-to ... --bbox-from ROOT/synth`), and merge oracle and NeRF "
+                    "grids (ROOT/merged, as `data merge`). Resumable: a finished stage is skipped, "
+                    "fitting resumes per scene.",
+    )
+    build.add_argument("--out", required=True, help="dataset root (ROOT)")
+    build.add_argument("--num-scenes", type=int, required=True, help="number of rooms")
+    build.add_argument("--seed", type=int, default=0, help="dataset seed (default 0)")
+    build.add_argument("--max-res", type=int, default=64, help="voxels along each grid's longest side (default 64)")
+    build.add_argument("--steps", type=int, default=None, help="NeRF training steps (default from TrainConfig)")
+    build.add_argument("--scenes-per-step", type=int, default=4, help="scenes per device in one step (K)")
+    build.add_argument("--image-size", type=int, default=128, help="render width = height in pixels")
+    build.add_argument("--views-general", type=int, default=100, help="general views per room")
+    build.add_argument("--views-per-object", type=int, default=4, help="close-up views per object")
+    build.add_argument("--quiet", action="store_true", help="no progress bars")
+    build.set_defaults(func=run_build)
+
+
 def _grid_args(p) -> None:
     p.add_argument("--max-res", type=int, default=160, help="voxels along the longest side (default 160)")
     p.add_argument("--bbox-from", default=None, help="features .npz whose bbox_min/bbox_max/resolution to reuse")
@@ -135,6 +201,56 @@ def run_fit(args) -> int:
     print(json.dumps(metrics, indent=2))
     print(f"held-out PSNR {metrics['psnr_test']:.2f} dB over {len(metrics['psnr_test_views'])} "
           f"{metrics['eval_split']} views; wrote {os.path.join(args.out, run_folder.METRICS_FILE)}")
+    return 0
+
+
+def run_fit_many(args) -> int:
+    import dataclasses
+
+    from nerfrpn_jax import distributed
+    from nerfrpn_jax.errors import InputError
+
+    try:
+        settings = distributed.settings_from_args(args)
+    except ValueError as e:
+        raise InputError(str(e)) from None
+    distributed.initialize(settings)
+
+    from nerfrpn_jax.nerf import fit_many
+    from nerfrpn_jax.nerf.fit_config import DEFAULT_RENDER, TrainConfig
+
+    config = TrainConfig(seed=args.seed)
+    overrides = {"steps": args.steps, "batch_rays": args.batch_rays, "holdout_every": args.holdout_every,
+                 "checkpoint_every": args.checkpoint_every}
+    config = dataclasses.replace(config, **{k: v for k, v in overrides.items() if v is not None})
+    render_config = DEFAULT_RENDER
+    if args.samples_per_ray:
+        render_config = dataclasses.replace(render_config, n_samples=args.samples_per_ray)
+    summary = fit_many.fit_many(
+        args.data, args.out, config, scenes_per_step=args.scenes_per_step, render_config=render_config,
+        with_depth=not args.no_depth, max_attempts=args.max_attempts, sample_to=args.sample_to,
+        bbox_from=args.bbox_from, max_res=args.max_res, progress=not args.quiet,
+    )
+    here = len(summary["fitted_here"])
+    line = f"fitted {here} scenes here in {summary['seconds']:.0f} s"
+    if "status_counts" in summary:
+        line += (f"; {summary['n_scenes']} scenes {summary['status_counts']}, mean held-out PSNR "
+                 f"{summary['psnr_test_mean'] or float('nan'):.2f} dB; wrote "
+                 f"{os.path.join(args.out, fit_many.SUMMARY_FILE)}")
+    print(line)
+    return 0 if summary.get("status_counts", {}).get("diverged", 0) == 0 else 3
+
+
+def run_build(args) -> int:
+    from nerfrpn_jax.nerf import build_dataset
+
+    summary = build_dataset.build_dataset(
+        args.out, num_scenes=args.num_scenes, seed=args.seed, max_res=args.max_res, steps=args.steps,
+        scenes_per_step=args.scenes_per_step, image_size=args.image_size, views_general=args.views_general,
+        views_per_object=args.views_per_object, progress=not args.quiet,
+    )
+    print(f"built {args.out}: {summary['merged']['scenes']} scenes per split in {summary['merged']['split_file']}; "
+          f"stages {summary['stages']}")
     return 0
 
 

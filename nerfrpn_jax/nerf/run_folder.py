@@ -74,7 +74,12 @@ def write_metrics(run_dir: str, metrics: dict) -> None:
 def _checkpointer(run_dir: str):
     import orbax.checkpoint as ocp
 
-    options = ocp.CheckpointManagerOptions(max_to_keep=2, enable_async_checkpointing=False)
+    # A run folder belongs to one process (`nerf fit-many` gives each process its own scenes):
+    # no barrier with the other processes of a multi-process job.
+    local = ocp.options.MultiprocessingOptions(primary_host=jax.process_index(),
+                                               active_processes={jax.process_index()})
+    options = ocp.CheckpointManagerOptions(max_to_keep=2, enable_async_checkpointing=False,
+                                           multiprocessing_options=local)
     return ocp.CheckpointManager(os.path.abspath(os.path.join(run_dir, CHECKPOINT_DIR)), options=options)
 
 

@@ -1,0 +1,158 @@
+"""`nerf fit-many`: many toy scenes fitted in one vmapped step over 2 forced host devices and over
+2 processes on 127.0.0.1; a diverging scene is retried, then skipped, without touching its
+neighbours; an interrupted run resumes from its group checkpoint; a finished one does nothing.
+
+The fits run in subprocesses started together (XLA flags must be set before jax starts): one
+with 2 forced host devices (fit_many_worker.py devices), and two joined by jax.distributed.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import make_toy_scene
+
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parents[1]
+GOOD = ["b_s0", "c_s0copy", "d_s1"]
+
+
+def _env(devices=None, cache=None) -> dict:
+    env = dict(os.environ, JAX_PLATFORMS="cpu", TF_CPP_MIN_LOG_LEVEL="2")
+    env["PYTHONPATH"] = os.pathsep.join([str(HERE), str(REPO), env.get("PYTHONPATH", "")])
+    flags = ["--xla_backend_optimization_level=0"]  # faster compiles, same semantics
+    if devices:
+        flags.append(f"--xla_force_host_platform_device_count={devices}")
+    env["XLA_FLAGS"] = " ".join(flags)
+    if cache:
+        env.update(JAX_COMPILATION_CACHE_DIR=str(cache), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+                   JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
+    return env
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _reference_root(root: Path, names) -> Path:
+    """A dataset in the released layout with one labelled box per scene and a split file."""
+    from nerfrpn_jax.data import layout
+
+    from conftest import BBOX_MAX, BBOX_MIN
+
+    for name in names:
+        box = np.array([[4.0, 4.0, 2.0, 2.0, 3.0, 2.0, 0.3]], np.float32)
+        layout.save_scene(root, name, np.zeros((8, 8, 4, 4), np.float32), BBOX_MIN, BBOX_MAX, box,
+                          density="alpha", categories=["chair"])
+    layout.save_split(root / "toy_split.npz", ["a_bad", "b_s0", "c_s0copy"], ["d_s1"], [])
+    return root
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    base = tmp_path_factory.mktemp("fit_many")
+    data, data_good = base / "data", base / "data_good"
+    for name, seed in (("a_bad", 2), ("b_s0", 0), ("d_s1", 1)):
+        make_toy_scene(str(data / name), n_views=6, size=12, seed=seed)
+    shutil.copytree(data / "b_s0", data / "c_s0copy")
+    for name in GOOD:
+        shutil.copytree(data / name, data_good / name)
+    ref = _reference_root(base / "ref", ["a_bad", *GOOD])
+    worker = [sys.executable, str(HERE / "fit_many_worker.py")]
+    port = _free_port()
+    commands = [(worker + ["devices", "--data", str(data), "--out", str(base / "devices"), "--ref", str(ref)],
+                 _env(devices=2))]
+    commands += [(worker + ["process", "--data", str(data_good), "--out", str(base / "processes"),
+                            "--process-id", str(i), "--num-processes", "2", "--port", str(port)],
+                  _env(cache=base / "cache")) for i in range(2)]
+    procs = [subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+             for cmd, env in commands]
+    logs = [p.communicate(timeout=600)[0] for p in procs]
+    for p, log in zip(procs, logs):
+        assert p.returncode == 0, log[-3000:]
+    with open(base / "devices" / "result.json") as f:
+        result = json.load(f)
+    return {"base": base, "devices": result, "logs": logs}
+
+
+def test_two_devices_fit_every_good_scene_and_skip_the_diverging_one(runs):
+    second = runs["devices"]["second"]
+    by_name = {s["name"]: s for s in second["scenes"]}
+    assert sorted(by_name) == ["a_bad", *GOOD] and second["status_counts"] == {"done": 3, "diverged": 1}
+    assert by_name["a_bad"]["status"] == "diverged" and by_name["a_bad"]["attempts"] == 2
+    for name in GOOD:
+        assert by_name[name]["status"] == "done" and by_name[name]["psnr_test"] > 8.0, by_name[name]
+    runs_dir = runs["base"] / "devices" / "runs"
+    devices = set()
+    for name in GOOD:
+        with open(runs_dir / name / "metrics.json") as f:
+            many = json.load(f)["fit_many"]
+        devices.add(many["device"])
+    assert len(devices) == 2  # the resumed group of 3 (+ 1 filler) spans both devices
+    # b_s0 and c_s0copy (the same data and seed) shared their first group with the NaN scene,
+    # b_s0 on its device: the same result shows that nothing leaked between vmapped scenes.
+    assert runs["devices"]["params_norm"] > 0.01
+    assert runs["devices"]["same_params_max_diff"] < 1e-5
+
+
+def test_interrupted_group_resumes_from_its_checkpoint_and_a_rerun_does_nothing(runs):
+    result = runs["devices"]
+    assert sorted(result["saved"]) == GOOD and result["partial"] == GOOD  # interrupted at step 6
+    runs_dir = runs["base"] / "devices" / "runs"
+    for name in GOOD:
+        with open(runs_dir / name / "metrics.json") as f:
+            assert json.load(f)["fit_many"]["resumed_from_step"] == 6
+        assert sorted(os.listdir(runs_dir / name)) == ["cameras.json", "checkpoints", "config.json", "metrics.json"]
+    assert not os.listdir(runs_dir / ".partial")
+    third = result["third"]
+    assert third["fitted_here"] == [] and third["status_counts"] == result["second"]["status_counts"]
+
+
+def test_sample_to_reuses_the_reference_grid_boxes_labels_and_split(runs):
+    from nerfrpn_jax.data import layout
+
+    sampled = runs["base"] / "devices" / "sampled"
+    assert layout.list_scenes(sampled) == GOOD
+    split = layout.load_split(sampled / "toy_split.npz")
+    assert split == {"train": ["b_s0", "c_s0copy"], "val": ["d_s1"], "test": []}
+    scene = layout.load_scene(sampled, "b_s0")
+    ref = layout.load_scene(runs["base"] / "ref", "b_s0")
+    assert scene.resolution == (8, 8, 4) and scene.frame == ref.frame
+    np.testing.assert_array_equal(scene.boxes, ref.boxes)
+    assert scene.categories == ["chair"] and scene.density_mode == "alpha"
+    assert 0.0 < float(scene.alpha.max()) <= 1.0
+
+
+def test_two_processes_fit_every_scene_exactly_once(runs):
+    out = runs["base"] / "processes"
+    with open(out / "summary.json") as f:
+        summary = json.load(f)
+    assert summary["status_counts"] == {"done": 3} and summary["processes"] == 2
+    owners = {}
+    for name in GOOD:
+        with open(out / name / "metrics.json") as f:
+            owners[name] = json.load(f)["fit_many"]["process"]
+    assert owners == {"b_s0": 0, "c_s0copy": 1, "d_s1": 0}  # scene i -> process i % 2
+    assert summary["fitted_here"] == ["b_s0", "d_s1"]  # process 0's share, written by it
+
+
+def test_cli_rejects_bbox_from_without_sample_to(tmp_path, capsys):
+    from nerfrpn_jax.cli import main
+
+    make_toy_scene(str(tmp_path / "data" / "s"), n_views=2, size=4)
+    code = main(["nerf", "fit-many", "--data", str(tmp_path / "data"), "--out", str(tmp_path / "runs"),
+                 "--bbox-from", str(tmp_path)])
+    assert code == 2 and "--bbox-from needs --sample-to" in capsys.readouterr().err
+    code = main(["nerf", "fit-many", "--data", str(tmp_path / "nowhere"), "--out", str(tmp_path / "runs")])
+    assert code == 2 and "folder not found" in capsys.readouterr().err
