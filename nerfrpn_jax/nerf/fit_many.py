@@ -127,14 +127,16 @@ def list_scene_dirs(data_dir: str) -> list[str]:
 # ----------------------------------------------------------------------------- compiled steps
 
 
-def _slot_step(state, grid, batch, key, scale, offset, *, update_grid, field_config, occupancy_config,
+def _slot_step(state, grid, batch, key, scale, offset, update_grid, *, field_config, occupancy_config,
                render_config, config):
     """One scene's step as in `nerfrpn_jax.nerf.fit.fit`: split the key chain, update the
-    occupancy grid on schedule, one `apply_step`. Returns (state, grid, key, stats)."""
+    occupancy grid when the () bool ``update_grid`` (the same for every scene: a real branch),
+    one `apply_step`. Returns (state, grid, key, stats)."""
     fc = _traced(field_config, scale, offset)
     key, k_step, k_occ = jax.random.split(key, 3)
-    if update_grid:
-        grid = occupancy.update(k_occ, grid, state.params, fc, occupancy_config)
+    grid = jax.lax.cond(
+        update_grid, lambda g: occupancy.update(k_occ, g, state.params, fc, occupancy_config), lambda g: g, grid
+    )
     state, stats = step_lib.apply_step(
         state, grid, batch, k_step, field_config=fc, render_config=render_config, config=config
     )
@@ -142,13 +144,15 @@ def _slot_step(state, grid, batch, key, scale, offset, *, update_grid, field_con
 
 
 @functools.lru_cache(maxsize=None)
-def _group_step(devices: tuple, update_grid: bool, field_config, occupancy_config, render_config, config):
-    """pmap over ``devices`` of vmap over scenes of `_slot_step`: arrays (D, K, ...)."""
+def _group_step(devices: tuple, field_config, occupancy_config, render_config, config):
+    """pmap over ``devices`` of vmap over scenes of `_slot_step`: arrays (D, K, ...), the
+    update flag shared."""
     fn = functools.partial(
-        _slot_step, update_grid=update_grid, field_config=field_config,
-        occupancy_config=occupancy_config, render_config=render_config, config=config,
+        _slot_step, field_config=field_config, occupancy_config=occupancy_config,
+        render_config=render_config, config=config,
     )
-    return jax.pmap(jax.vmap(fn), devices=list(devices), donate_argnums=(0, 1, 3))
+    axes = (0, 0, 0, 0, 0, 0, None)
+    return jax.pmap(jax.vmap(fn, in_axes=axes), in_axes=axes, devices=list(devices), donate_argnums=(0, 1, 3))
 
 
 @functools.partial(jax.jit, static_argnames=("n",))
@@ -322,8 +326,16 @@ def _stack(trees, devices: int):
     return jax.tree.map(lambda *x: np.stack(x).reshape(devices, -1, *np.shape(x[0])), *trees)
 
 
-def _unstack(tree, i: int, k: int):
-    return jax.tree.map(lambda x: np.asarray(x[i // k, i % k]), tree)
+def _unstack(host_tree, i: int, k: int):
+    """Slot ``i`` of a (D, K, ...) host tree (numpy: indexing device arrays compiles)."""
+    return jax.tree.map(lambda x: x[i // k, i % k], host_tree)
+
+
+@functools.lru_cache(maxsize=None)
+def _to_devices(devices: tuple):
+    """Identity pmap: (D, ...) host arrays -> the device arrays the group step returns, so that
+    its first call sees the argument placement of every later one (one compile, not two)."""
+    return jax.pmap(lambda tree: tree, devices=list(devices))
 
 
 def _save_partial(settings: _Settings, slot: _Slot, state, grid) -> None:
@@ -347,13 +359,13 @@ def _run_group(settings: _Settings, slots: list[_Slot], devices: tuple, k: int, 
     frames = [_frame_arrays(s.field_config) for s in slots]
     scales = _stack([f[0] for f in frames], n_dev)
     offsets = _stack([f[1] for f in frames], n_dev)
+    states, grids, keys, scales, offsets = _to_devices(devices)((states, grids, keys, scales, offsets))
+    fn = _group_step(devices, unit_fc, settings.occupancy_config, settings.render_config, step_config)
     start = time.perf_counter()
     for step in range(first.start_step, config.steps):
         update_grid = step >= config.occupancy_start and step % config.occupancy_every == 0
-        fn = _group_step(devices, update_grid, unit_fc, settings.occupancy_config, settings.render_config,
-                         step_config)
         batches = _stack([s.pool.batch(config.batch_rays) for s in slots], n_dev)
-        states, grids, keys, stats = fn(states, grids, batches, keys, scales, offsets)
+        states, grids, keys, stats = fn(states, grids, batches, keys, scales, offsets, np.bool_(update_grid))
         finite = np.asarray(stats["finite"]).reshape(-1)
         for i, slot in enumerate(slots):
             if slot.active and slot.guard.record(bool(finite[i])):
@@ -366,13 +378,14 @@ def _run_group(settings: _Settings, slots: list[_Slot], devices: tuple, k: int, 
             bar.set_postfix(group=info["group"], step=step + 1,
                             psnr=f"{psnr(float(np.mean(live))) if live else float('nan'):.2f}")
         if (config.checkpoint_every and (step + 1) % config.checkpoint_every == 0 and step + 1 < config.steps):
+            host_states, host_grids = jax.device_get((states, grids))
             for i, slot in enumerate(slots):
                 if slot.active and slot.guard.consecutive == 0 and not info["filler"][i]:
-                    _save_partial(settings, slot, _unstack(states, i, k), _unstack(grids, i, k))
-    jax.block_until_ready(states)
+                    _save_partial(settings, slot, _unstack(host_states, i, k), _unstack(host_grids, i, k))
+    host_states, host_grids = jax.device_get((states, grids))
     seconds = time.perf_counter() - start
     for i, slot in enumerate(slots):
-        slot.state, slot.grid = _unstack(states, i, k), _unstack(grids, i, k)
+        slot.state, slot.grid = _unstack(host_states, i, k), _unstack(host_grids, i, k)
     return seconds
 
 

@@ -1,0 +1,148 @@
+"""Benchmark of `nerf fit-many`: scenes per hour for K = 1 (one `nerf fit` after another) and
+for fit-many with K = 1, 2, 4, 8 scenes per step, in the same run, with held-out PSNR per scene
+against the single fits and peak memory per configuration.
+
+Steps:
+
+1. Generate rooms with posed images (``nerfrpn data synth --images``; reused with --data).
+2. Baseline: `nerfrpn_jax.nerf.fit.fit` on each room in turn, the `TrainConfig` defaults but
+   --steps and --batch-rays.
+3. `nerfrpn_jax.nerf.fit_many.fit_many` of all rooms with the same settings for each K.
+
+Each configuration runs in its own subprocess (its own compiles, its peak resident memory
+from ``ru_maxrss``) one after another; time is the configuration's wall clock from the first
+scene read to the last run folder written, compiles included (what a user waits for).
+Scenes per hour = rooms / time. PSNR: held-out, per room, minus the baseline's.
+
+Writes a table to stdout and experiments/results/bench_fit_many.json (with the sizes, the
+machine and the load average at the start and end: timings on a shared CPU are noisy).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+
+RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "bench_fit_many.json")
+
+
+def _one(args) -> None:
+    """Child: one configuration; prints a JSON line."""
+    import dataclasses
+
+    import jax
+
+    from nerfrpn_jax.nerf import fit, fit_many
+    from nerfrpn_jax.nerf.fit_config import TrainConfig
+
+    config = dataclasses.replace(TrainConfig(), steps=args.steps, batch_rays=args.batch_rays)
+    data = os.path.join(args.data, "nerf")
+    names = fit_many.list_scene_dirs(data)[: args.num_scenes]
+    start = time.perf_counter()
+    psnrs = {}
+    if args.one == "fit":
+        for name in names:
+            m = fit.fit(os.path.join(data, name), os.path.join(args.work, name), config, progress=False)
+            psnrs[name] = m["psnr_test"]
+    else:
+        subset = os.path.join(args.work, "data")
+        os.makedirs(subset, exist_ok=True)
+        for name in names:  # the first num_scenes rooms only
+            if not os.path.exists(os.path.join(subset, name)):
+                os.symlink(os.path.abspath(os.path.join(data, name)), os.path.join(subset, name))
+        summary = fit_many.fit_many(subset, os.path.join(args.work, "runs"), config,
+                                    scenes_per_step=int(args.one), progress=False)
+        psnrs = {s["name"]: s["psnr_test"] for s in summary["scenes"]}
+    seconds = time.perf_counter() - start
+    print(json.dumps({"seconds": seconds, "psnr": psnrs, "devices": len(jax.local_devices()),
+                      "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--data", default=None, help="a `data synth --images` folder to reuse")
+    parser.add_argument("--work", default=None, help="working folder (default: a temporary one)")
+    parser.add_argument("--num-scenes", type=int, default=8)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--image-size", type=int, default=32)
+    parser.add_argument("--views-general", type=int, default=24)
+    parser.add_argument("--views-per-object", type=int, default=1)
+    parser.add_argument("--steps", type=int, default=150)
+    parser.add_argument("--batch-rays", type=int, default=512)
+    parser.add_argument("--ks", default="1,2,4,8", help="fit-many scenes per step to measure")
+    parser.add_argument("--out", default=RESULTS)
+    parser.add_argument("--one", default=None, help=argparse.SUPPRESS)  # child mode: "fit" or K
+    args = parser.parse_args(argv)
+    if args.one:
+        _one(args)
+        return 0
+
+    work = args.work or tempfile.mkdtemp(prefix="bench_fit_many_")
+    load_start = os.getloadavg()
+    data = args.data or os.path.join(work, "synth")
+    if not os.path.isdir(os.path.join(data, "nerf")):
+        from nerfrpn_jax.data.synth.generate import SynthConfig, generate_dataset
+        from nerfrpn_jax.data.synth.transforms import ViewConfig
+
+        views = ViewConfig(general=args.views_general, per_object=args.views_per_object, size=args.image_size)
+        generate_dataset(data, SynthConfig(num_scenes=args.num_scenes, seed=args.seed, max_res=32, images=True,
+                                           views=views), progress=False)
+    runs = {}
+    for one in ["fit", *args.ks.split(",")]:
+        cmd = [sys.executable, os.path.abspath(__file__), "--one", one, "--data", data,
+               "--work", os.path.join(work, f"run_{one}"), "--num-scenes", str(args.num_scenes),
+               "--steps", str(args.steps), "--batch-rays", str(args.batch_rays)]
+        proc = subprocess.run(cmd, capture_output=True, text=True)
+        if proc.returncode != 0:
+            print(proc.stderr[-3000:], file=sys.stderr)
+            return 1
+        runs[one] = json.loads(proc.stdout.strip().splitlines()[-1])
+        print(f"{one}: {runs[one]['seconds']:.0f} s", flush=True)
+
+    base = runs["fit"]
+    rows = []
+    for one, r in runs.items():
+        diffs = [r["psnr"][n] - base["psnr"][n] for n in base["psnr"]]
+        rows.append({
+            "config": "nerf fit, one after another" if one == "fit" else f"fit-many K={one}",
+            "scenes_per_step": 1 if one == "fit" else int(one),
+            "seconds": r["seconds"],
+            "scenes_per_hour": len(r["psnr"]) / r["seconds"] * 3600,
+            "speedup": base["seconds"] / r["seconds"],
+            "psnr_mean": sum(r["psnr"].values()) / len(r["psnr"]),
+            "psnr_minus_single_max_abs": max(abs(d) for d in diffs),
+            "peak_rss_mib": r["peak_rss_mib"],
+            "psnr_per_scene": r["psnr"],
+        })
+    result = {
+        "sizes": {"num_scenes": args.num_scenes, "image_size": args.image_size,
+                  "views_general": args.views_general, "views_per_object": args.views_per_object,
+                  "steps": args.steps, "batch_rays": args.batch_rays,
+                  "other settings": "TrainConfig / default grid, render and occupancy configs of nerf fit"},
+        "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "devices": base["devices"],
+                    "load_average_start": load_start, "load_average_end": os.getloadavg()},
+        "rows": rows,
+    }
+    os.makedirs(os.path.dirname(args.out), exist_ok=True)
+    from nerfrpn_jax import files
+
+    files.write_json(args.out, result)
+    print(f"{'configuration':<28} | {'s':>6} | {'scenes/h':>8} | {'x':>5} | {'PSNR':>6} | "
+          f"{'|dPSNR| max':>11} | {'peak MiB':>8}")
+    print("-" * 92)
+    for r in rows:
+        print(f"{r['config']:<28} | {r['seconds']:>6.0f} | {r['scenes_per_hour']:>8.1f} | {r['speedup']:>5.2f} | "
+              f"{r['psnr_mean']:>6.2f} | {r['psnr_minus_single_max_abs']:>11.3f} | {r['peak_rss_mib']:>8.0f}")
+    print(f"load average {load_start} -> {os.getloadavg()}; wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
