@@ -92,8 +92,8 @@ def main(argv=None) -> int:
         from nerfrpn_jax.data.synth.transforms import ViewConfig
 
         views = ViewConfig(general=args.views_general, per_object=args.views_per_object, size=args.image_size)
-        generate_dataset(data, SynthConfig(num_scenes=args.num_scenes, seed=args.seed, max_res=32, images=True,
-                                           views=views), progress=False)
+        synth = SynthConfig(num_scenes=args.num_scenes, seed=args.seed, max_res=32, images=True, views=views)
+        generate_dataset(data, synth, progress=False)
     runs = {}
     for one in ["fit", *args.ks.split(",")]:
         cmd = [sys.executable, os.path.abspath(__file__), "--one", one, "--data", data,
@@ -138,8 +138,9 @@ def main(argv=None) -> int:
           f"{'|dPSNR| max':>11} | {'peak MiB':>8}")
     print("-" * 92)
     for r in rows:
-        print(f"{r['config']:<28} | {r['seconds']:>6.0f} | {r['scenes_per_hour']:>8.1f} | {r['speedup']:>5.2f} | "
-              f"{r['psnr_mean']:>6.2f} | {r['psnr_minus_single_max_abs']:>11.3f} | {r['peak_rss_mib']:>8.0f}")
+        print(f"{r['config']:<28} | {r['seconds']:>6.0f} | {r['scenes_per_hour']:>8.1f} | "
+              f"{r['speedup']:>5.2f} | {r['psnr_mean']:>6.2f} | {r['psnr_minus_single_max_abs']:>11.3f} | "
+              f"{r['peak_rss_mib']:>8.0f}")
     print(f"load average {load_start} -> {os.getloadavg()}; wrote {args.out}")
     return 0
 

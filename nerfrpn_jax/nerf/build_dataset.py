@@ -90,8 +90,8 @@ def build_dataset(
         raise RuntimeError(f"{runs}: not every scene was fitted ({counts}); see {fit_many.SUMMARY_FILE}")
     if os.path.isfile(os.path.join(merged, MERGED_SPLIT)):
         stages["merge"] = "skipped"
-        merge = {"split_file": os.path.join(merged, MERGED_SPLIT),
-                 "scenes": {s: len(v) for s, v in layout.load_split(os.path.join(merged, MERGED_SPLIT)).items()}}
+        split = layout.load_split(os.path.join(merged, MERGED_SPLIT))
+        merge = {"split_file": os.path.join(merged, MERGED_SPLIT), "scenes": {s: len(v) for s, v in split.items()}}
     else:
         sources = [MergeSource(synth, prefix=ORACLE_PREFIX), MergeSource(nerf, prefix=NERF_PREFIX)]
         with files.staged_dir(merged, overwrite=True) as tmp:

@@ -52,8 +52,8 @@ def register(subparsers) -> None:
     many = sub.add_parser(
         "fit-many", help="fit one field per scene folder, many scenes per step, resumably",
         description="Fit every scene folder of DIR (each with transforms.json) into RUNS/<scene> (the run "
-                    "folder of `nerf fit`, written whole when the scene finishes), K scenes per device in one "
-                    "vmapped step over all local devices (and processes: each takes its share of scenes). "
+                    "folder of `nerf fit`, written whole when the scene finishes), K scenes per device in "
+                    "one vmapped step over all local devices (and processes: each takes its share). "
                     "A restart skips finished scenes and resumes the interrupted group from its last "
                     "checkpoint; RUNS/summary.json lists every scene. Scenes are grouped by the compiled "
                     "step's shape (hash grid from the image size, depth or not); view counts may differ.",
@@ -153,8 +153,8 @@ def _register_build(sub) -> None:
     build.add_argument("--out", required=True, help="dataset root (ROOT)")
     build.add_argument("--num-scenes", type=int, required=True, help="number of rooms")
     build.add_argument("--seed", type=int, default=0, help="dataset seed (default 0)")
-    build.add_argument("--max-res", type=int, default=64, help="voxels along each grid's longest side (default 64)")
-    build.add_argument("--steps", type=int, default=None, help="NeRF training steps (default from TrainConfig)")
+    build.add_argument("--max-res", type=int, default=64, help="voxels along each grid's longest side")
+    build.add_argument("--steps", type=int, default=None, help="NeRF training steps (default: TrainConfig's)")
     build.add_argument("--scenes-per-step", type=int, default=4, help="scenes per device in one step (K)")
     build.add_argument("--image-size", type=int, default=128, help="render width = height in pixels")
     build.add_argument("--views-general", type=int, default=100, help="general views per room")
@@ -249,7 +249,8 @@ def run_build(args) -> int:
         scenes_per_step=args.scenes_per_step, image_size=args.image_size, views_general=args.views_general,
         views_per_object=args.views_per_object, progress=not args.quiet,
     )
-    print(f"built {args.out}: {summary['merged']['scenes']} scenes per split in {summary['merged']['split_file']}; "
+    merged = summary["merged"]
+    print(f"built {args.out}: {merged['scenes']} scenes per split in {merged['split_file']}; "
           f"stages {summary['stages']}")
     return 0
 

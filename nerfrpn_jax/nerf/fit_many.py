@@ -66,7 +66,6 @@ import time
 from typing import Any, Optional
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from nerfrpn_jax import files, training
@@ -114,10 +113,10 @@ def list_scene_dirs(data_dir: str) -> list[str]:
     transforms_train.json (InputError when there are none)."""
     if not os.path.isdir(data_dir):
         raise MissingInputError(f"--data {data_dir}: folder not found")
+    marks = ("transforms.json", "transforms_train.json")
     names = sorted(
         n for n in os.listdir(data_dir)
-        if not n.startswith(".") and any(
-            os.path.isfile(os.path.join(data_dir, n, f)) for f in ("transforms.json", "transforms_train.json"))
+        if not n.startswith(".") and any(os.path.isfile(os.path.join(data_dir, n, f)) for f in marks)
     )
     if not names:
         raise InputError(f"--data {data_dir}: no scene folder with transforms.json or transforms_train.json")
@@ -135,7 +134,8 @@ def _slot_step(state, grid, batch, key, scale, offset, update_grid, *, field_con
     fc = _traced(field_config, scale, offset)
     key, k_step, k_occ = jax.random.split(key, 3)
     grid = jax.lax.cond(
-        update_grid, lambda g: occupancy.update(k_occ, g, state.params, fc, occupancy_config), lambda g: g, grid
+        update_grid, lambda g: occupancy.update(k_occ, g, state.params, fc, occupancy_config),
+        lambda g: g, grid,
     )
     state, stats = step_lib.apply_step(
         state, grid, batch, k_step, field_config=fc, render_config=render_config, config=config
@@ -284,7 +284,9 @@ def _prepare(settings: _Settings, name: str, attempt: int, resume_step: int) -> 
     """Reads a scene and makes its slot: fresh (as `fit.fit` with seed + attempt) or from the
     partial checkpoint at ``resume_step``."""
     scene_dir = os.path.join(settings.data_dir, name)
-    scene = rays.read_scene(scene_dir, holdout_every=settings.config.holdout_every, with_depth=settings.with_depth)
+    scene = rays.read_scene(
+        scene_dir, holdout_every=settings.config.holdout_every, with_depth=settings.with_depth
+    )
     config = dataclasses.replace(settings.config, seed=settings.config.seed + attempt)
     config = dataclasses.replace(config, background=scene_background(scene.train, config))
     grid_config = settings.grid_config
@@ -377,7 +379,7 @@ def _run_group(settings: _Settings, slots: list[_Slot], devices: tuple, k: int, 
             live = [m for m, s in zip(mse, slots) if s.active]
             bar.set_postfix(group=info["group"], step=step + 1,
                             psnr=f"{psnr(float(np.mean(live))) if live else float('nan'):.2f}")
-        if (config.checkpoint_every and (step + 1) % config.checkpoint_every == 0 and step + 1 < config.steps):
+        if config.checkpoint_every and (step + 1) % config.checkpoint_every == 0 and step + 1 < config.steps:
             host_states, host_grids = jax.device_get((states, grids))
             for i, slot in enumerate(slots):
                 if slot.active and slot.guard.consecutive == 0 and not info["filler"][i]:
@@ -415,9 +417,9 @@ def _finish(settings: _Settings, slot: _Slot, seconds: float, extra: dict) -> di
     scene_dir = os.path.join(settings.data_dir, slot.name)
     with files.staged_dir(os.path.join(settings.runs_dir, slot.name), overwrite=True) as tmp:
         run_folder.write_config(
-            str(tmp), scene_dir, scene, field_config=slot.field_config, render_config=settings.eval_render_config,
-            train_render_config=settings.render_config, occupancy_config=settings.occupancy_config,
-            train_config=slot.config,
+            str(tmp), scene_dir, scene, field_config=slot.field_config,
+            render_config=settings.eval_render_config, train_render_config=settings.render_config,
+            occupancy_config=settings.occupancy_config, train_config=slot.config,
         )
         run_folder.write_cameras(str(tmp), scene)
         run_folder.save_checkpoint(str(tmp), slot.state, slot.grid)
@@ -540,7 +542,9 @@ def fit_many(
 
         missing = [n for n in names if not os.path.isfile(layout.features_path(bbox_from, n))]
         if missing:
-            raise MissingInputError(f"--bbox-from {bbox_from}: no features for scene(s) {', '.join(missing[:5])}")
+            raise MissingInputError(
+                f"--bbox-from {bbox_from}: no features/<scene>.npz for scene(s) {', '.join(missing[:5])}"
+            )
     eval_render_config = eval_render_config or dataclasses.replace(
         render_config, n_samples=max(render_config.n_samples, EVAL_SAMPLES_PER_RAY), sample_budget=0
     )
@@ -589,9 +593,9 @@ def fit_many(
                           f"{config.seed + slot.attempt + 1}")
                 queue.append((slot.name, slot.attempt + 1, 0))
             else:
-                files.write_json(os.path.join(runs_dir, FAILED_DIR, slot.name + ".json"),
-                                 {"status": "diverged", "message": slot.diverged, "attempts": slot.attempt + 1,
-                                  "process": process, "psnr_test": None, "seconds": seconds})
+                record = {"status": "diverged", "message": slot.diverged, "attempts": slot.attempt + 1,
+                          "process": process, "psnr_test": None, "seconds": seconds}
+                files.write_json(os.path.join(runs_dir, FAILED_DIR, slot.name + ".json"), record)
                 bar.write(f"nerf fit-many: {slot.name} diverged on {slot.attempt + 1} attempts; skipped")
                 failed.append(slot.name)
                 bar.update()

@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 
 STEPS, CHECKPOINT_EVERY, BATCH = 12, 6, 128
 
@@ -78,8 +77,10 @@ def run_devices(args) -> None:
     partial = sorted(os.listdir(os.path.join(runs, fit_many.PARTIAL_DIR)))
     second = fit_many.fit_many(args.data, runs, **kwargs)
     third = fit_many.fit_many(args.data, runs, **kwargs)
-    params = {n: np.concatenate([np.ravel(x) for x in jax.tree.leaves(run_folder.load_run(os.path.join(runs, n)).params)])
-              for n in ("b_s0", "c_s0copy")}
+    params = {}
+    for n in ("b_s0", "c_s0copy"):
+        leaves = jax.tree.leaves(run_folder.load_run(os.path.join(runs, n)).params)
+        params[n] = np.concatenate([np.ravel(x) for x in leaves])
     out = {"saved": saved, "partial": partial, "second": second, "third": third,
            "same_params_max_diff": float(np.abs(params["b_s0"] - params["c_s0copy"]).max()),
            "params_norm": float(np.abs(params["b_s0"]).max())}

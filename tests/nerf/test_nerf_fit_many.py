@@ -113,7 +113,8 @@ def test_interrupted_group_resumes_from_its_checkpoint_and_a_rerun_does_nothing(
     for name in GOOD:
         with open(runs_dir / name / "metrics.json") as f:
             assert json.load(f)["fit_many"]["resumed_from_step"] == 6
-        assert sorted(os.listdir(runs_dir / name)) == ["cameras.json", "checkpoints", "config.json", "metrics.json"]
+        listing = sorted(os.listdir(runs_dir / name))
+        assert listing == ["cameras.json", "checkpoints", "config.json", "metrics.json"]
     assert not os.listdir(runs_dir / ".partial")
     third = result["third"]
     assert third["fitted_here"] == [] and third["status_counts"] == result["second"]["status_counts"]
