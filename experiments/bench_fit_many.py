@@ -61,8 +61,12 @@ def _one(args) -> None:
                                     scenes_per_step=int(args.one), progress=False)
         psnrs = {s["name"]: s["psnr_test"] for s in summary["scenes"]}
     seconds = time.perf_counter() - start
-    print(json.dumps({"seconds": seconds, "psnr": psnrs, "devices": len(jax.local_devices()),
-                      "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+    result = {"seconds": seconds, "psnr": psnrs, "devices": len(jax.local_devices()),
+              "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+    from nerfrpn_jax import files
+
+    files.write_json(os.path.join(args.work, "result.json"), result)  # also kept per configuration
+    print(json.dumps(result))
 
 
 def main(argv=None) -> int:

@@ -274,7 +274,7 @@ def _restore(folder: str, step: int, state, grid):
 
     target = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype),
                           _checkpoint_tree(state, grid))
-    with run_folder._checkpointer(folder) as manager:
+    with run_folder._process_local(), run_folder._checkpointer(folder) as manager:
         tree = manager.restore(step, args=ocp.args.StandardRestore(target))
     state = step_lib.TrainState(tree["step"], tree["params"], tree["opt_state"])
     return jax.tree.map(np.asarray, state), jax.tree.map(np.asarray, occupancy.OccupancyGrid(**tree["grid"]))

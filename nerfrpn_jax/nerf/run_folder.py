@@ -8,6 +8,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
@@ -75,20 +76,41 @@ def _checkpointer(run_dir: str):
     import orbax.checkpoint as ocp
 
     # A run folder belongs to one process (`nerf fit-many` gives each process its own scenes):
-    # no barrier with the other processes of a multi-process job.
-    local = ocp.options.MultiprocessingOptions(primary_host=jax.process_index(),
-                                               active_processes={jax.process_index()})
+    # orbax runs as the only, primary process (`_process_local`), no barrier with the others.
+    local = ocp.options.MultiprocessingOptions(primary_host=0, active_processes={0})
     options = ocp.CheckpointManagerOptions(max_to_keep=2, enable_async_checkpointing=False,
                                            multiprocessing_options=local)
-    return ocp.CheckpointManager(os.path.abspath(os.path.join(run_dir, CHECKPOINT_DIR)), options=options)
+    return ocp.CheckpointManager(os.path.abspath(os.path.join(run_dir, CHECKPOINT_DIR)), options=options,
+                                 item_handlers=ocp.StandardCheckpointHandler(multiprocessing_options=local))
+
+
+@contextlib.contextmanager
+def _process_local():
+    """In a multi-process job, makes orbax see this process as process 0 while it reads or
+    writes a run folder: orbax 0.12 writes numpy arrays only on process 0 and refuses
+    process-local jax arrays, but a run folder is one process's own. A no-op otherwise."""
+    if jax.process_count() == 1:
+        yield
+        return
+    from orbax.checkpoint._src.multihost import multihost
+
+    real = multihost.process_index
+    multihost.process_index = lambda: 0
+    try:
+        yield
+    finally:
+        multihost.process_index = real
 
 
 def save_checkpoint(run_dir: str, state: TrainState, grid: occupancy.OccupancyGrid) -> None:
     """RUN_DIR/checkpoints/<step>/: state and occupancy grid (the newest two are kept)."""
     import orbax.checkpoint as ocp
 
-    tree = {"step": state.step, "params": state.params, "opt_state": state.opt_state, "grid": grid._asdict()}
-    with _checkpointer(run_dir) as manager:
+    # Host copies: orbax refuses process-local device arrays in a multi-process job.
+    tree = jax.device_get(
+        {"step": state.step, "params": state.params, "opt_state": state.opt_state, "grid": grid._asdict()}
+    )
+    with _process_local(), _checkpointer(run_dir) as manager:
         manager.save(int(state.step), args=ocp.args.StandardSave(tree), force=True)
         manager.wait_until_finished()
 
@@ -142,7 +164,7 @@ def load_run(run_dir: str) -> Run:
         "opt_state": abstract_state.opt_state,
         "grid": abstract_grid._asdict(),
     }
-    with _checkpointer(run_dir) as manager:
+    with _process_local(), _checkpointer(run_dir) as manager:
         step = manager.latest_step()
         if step is None:
             raise ValueError(f"{run_dir}: no checkpoint in {CHECKPOINT_DIR}/")

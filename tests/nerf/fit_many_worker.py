@@ -7,7 +7,8 @@
       --bbox-from ROOT. Writes OUT/result.json (the three summaries, final params of b_s0 and
       c_s0copy).
   python fit_many_worker.py process --data DIR --out DIR --process-id I --num-processes N --port P
-      one of N processes on 127.0.0.1 (1 CPU device each) joined through jax.distributed.
+      one of N processes on 127.0.0.1 (1 CPU device each) joined through jax.distributed;
+      process 1 then fits its scene c_s0copy with `nerf fit`'s `fit` too (OUT/../single.json).
 """
 
 from __future__ import annotations
@@ -101,6 +102,20 @@ def run_process(args) -> None:
 
     assert jax.process_count() == args.num_processes
     fit_many.fit_many(args.data, args.out, **tiny(), scenes_per_step=1, progress=False)
+    if args.process_id == 1:  # the single-scene `nerf fit` of its scene, same settings
+        import numpy as np
+
+        from nerfrpn_jax.nerf import fit, run_folder
+
+        kwargs = tiny()
+        single_dir = os.path.join(os.path.dirname(args.out), "single")
+        metrics = fit.fit(os.path.join(args.data, "c_s0copy"), single_dir, kwargs.pop("config"), progress=False,
+                          **kwargs)
+        flat = [np.concatenate([np.ravel(x) for x in jax.tree.leaves(run_folder.load_run(d).params)])
+                for d in (single_dir, os.path.join(args.out, "c_s0copy"))]
+        with open(os.path.join(os.path.dirname(args.out), "single.json"), "w") as f:
+            json.dump({"psnr_test": metrics["psnr_test"], "params_max_diff": float(np.abs(flat[0] - flat[1]).max()),
+                       "params_max": float(np.abs(flat[0]).max())}, f)
 
 
 def main() -> None:

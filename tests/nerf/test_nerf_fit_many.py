@@ -148,6 +148,17 @@ def test_two_processes_fit_every_scene_exactly_once(runs):
     assert summary["fitted_here"] == ["b_s0", "d_s1"]  # process 0's share, written by it
 
 
+def test_fit_many_equals_single_nerf_fit_with_the_same_settings(runs):
+    """Process 1's fit-many of c_s0copy against `fit.fit` of it: same init, keys and batches;
+    only float rounding differs (the frame traced, not a constant)."""
+    with open(runs["base"] / "single.json") as f:
+        single = json.load(f)
+    with open(runs["base"] / "processes" / "c_s0copy" / "metrics.json") as f:
+        many = json.load(f)
+    assert many["psnr_test"] == pytest.approx(single["psnr_test"], abs=0.02)
+    assert single["params_max"] > 0.01 and single["params_max_diff"] < 1e-3 * single["params_max"], single
+
+
 def test_cli_rejects_bbox_from_without_sample_to(tmp_path, capsys):
     from nerfrpn_jax.cli import main
 
