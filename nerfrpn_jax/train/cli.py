@@ -5,7 +5,7 @@
 Config overrides use the ml_collections form (``--config.optim.lr=1e-4`` or
 ``--config.optim.lr 1e-4``) and may appear anywhere after ``train``. Multi-process runs add
 ``--coordinator-address HOST:PORT --num-processes N --process-id I`` (or the environment
-variables of `nerfrpn_jax.train.distributed`). Exit status (`nerfrpn_jax.cli`): 0 done, 2 bad
+variables of `nerfrpn_jax.distributed`). Exit status (`nerfrpn_jax.cli`): 0 done, 2 bad
 config, flags, data or workdir (one line), 3 stopped by the non-finite-loss guard.
 
 jax and the model code are imported inside `run_train`, so ``nerfrpn --help`` stays fast.
@@ -63,16 +63,9 @@ def register(subparsers) -> None:
     parser.add_argument("--print-config", action="store_true",
                         help="print the resolved config as JSON and exit")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    dist = parser.add_argument_group("multi-process (defaults from JAX_COORDINATOR_ADDRESS, "
-                                     "JAX_NUM_PROCESSES, JAX_PROCESS_ID, JAX_LOCAL_DEVICE_IDS)")
-    dist.add_argument("--coordinator-address", default=None, metavar="HOST:PORT",
-                      help="process 0's address and a free port")
-    dist.add_argument("--num-processes", type=int, default=None, help="number of processes")
-    dist.add_argument("--process-id", type=int, default=None, help="this process's id in [0, N)")
-    dist.add_argument("--local-device-ids", default=None, metavar="IDS",
-                      help="comma-separated local device ids")
-    dist.add_argument("--cluster-detection", choices=("none", "auto"), default="none",
-                      help="'auto': let jax detect Slurm / Open MPI / TPU / Kubernetes settings")
+    from nerfrpn_jax import distributed
+
+    distributed.add_flags(parser)
     parser.set_defaults(func=run_train, config_overrides=[])
 
 
@@ -105,14 +98,10 @@ def run_train(args: argparse.Namespace) -> int:
 
     files.check_output_dir(args.workdir, "--workdir", overwrite=True)
 
-    from nerfrpn_jax.train import distributed
+    from nerfrpn_jax import distributed
 
     try:
-        settings = distributed.resolve_settings(
-            coordinator_address=args.coordinator_address, num_processes=args.num_processes,
-            process_id=args.process_id, local_device_ids=args.local_device_ids,
-            cluster_detection=args.cluster_detection,
-        )
+        settings = distributed.settings_from_args(args)
     except ValueError as e:
         raise ConfigError(str(e)) from None
     distributed.initialize(settings)

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-from nerfrpn_jax.train.distributed import resolve_settings
+from nerfrpn_jax.distributed import resolve_settings
 
 
 def test_single_process_needs_nothing():

@@ -59,7 +59,7 @@ def run_devices(args) -> None:
 
 
 def run_process(args) -> None:
-    from nerfrpn_jax.train import distributed
+    from nerfrpn_jax import distributed
 
     settings = distributed.resolve_settings(
         coordinator_address=f"127.0.0.1:{args.port}", num_processes=args.num_processes,
