@@ -39,6 +39,32 @@ COMMAND_MODULES = (
 )
 
 
+# One example per command, shown at the end of its --help (a command's own epilog wins).
+EXAMPLES = {
+    "nerfrpn nerf fit-many": "nerfrpn nerf fit-many --data data/synth/nerf --out runs/nerf --scenes-per-step 4",
+    "nerfrpn nerf render": "nerfrpn nerf render --run runs/nerf_00000 --out view.png --frame 3",
+    "nerfrpn nerf sample": "nerfrpn nerf sample --run runs/nerf_00000 --out sampled/features/synth_00000.npz "
+                           "--bbox-from data/synth/features/synth_00000.npz",
+    "nerfrpn nerf import-ngp": "nerfrpn nerf import-ngp --ngp room.ingp --out room_features.npz --max-res 160",
+    "nerfrpn nerf export-ngp": "nerfrpn nerf export-ngp --run runs/nerf_00000 --out room.ingp",
+    "nerfrpn data build": "nerfrpn data build --out data/built --num-scenes 36 --seed 1 --max-res 64",
+    "nerfrpn view": "nerfrpn view --features data/synth/features/synth_00000.npz --gt --proposals det/proposals.json",
+    "nerfrpn edit": "nerfrpn edit --nerf-run runs/nerf_00000 --proposals det/proposals.json --remove 0 "
+                    "--out runs/nerf_00000_edited",
+    "nerfrpn demo": "nerfrpn demo --out demo_out --seed 0",
+}
+
+
+def _add_examples(parser: argparse.ArgumentParser) -> None:
+    """Puts `EXAMPLES` into the epilogs of the commands that have none (recursively)."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in action.choices.values():
+                if not sub.epilog and sub.prog in EXAMPLES:
+                    sub.epilog = f"example:\n  {EXAMPLES[sub.prog]}"
+                _add_examples(sub)
+
+
 def _available_modules():
     for name in COMMAND_MODULES:
         try:
@@ -87,6 +113,7 @@ def build_parser() -> argparse.ArgumentParser:
     subparsers.required = True
     for module in _available_modules():
         module.register(subparsers)
+    _add_examples(parser)
     return parser
 
 

@@ -333,3 +333,44 @@ def test_bad_input_gets_one_clear_line(case, bad):
 
 def test_cases_are_many_and_distinct():
     assert len({c.id for c in CASES}) == len(CASES)
+
+
+def _leaf_parsers(parser):
+    import argparse
+
+    subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    if not subs:
+        yield parser
+        return
+    for sub in subs[0].choices.values():
+        yield from _leaf_parsers(sub)
+
+
+def test_every_command_help_shows_an_example_and_defaults():
+    from nerfrpn_jax.cli import build_parser
+
+    leaves = list(_leaf_parsers(build_parser()))
+    assert len(leaves) >= 15
+    for leaf in leaves:
+        text = leaf.format_help()
+        assert "example" in text and "  nerfrpn " in text, leaf.prog
+        formatter = leaf._get_formatter()
+        for action in leaf._actions:
+            if action.option_strings and action.default not in (None, False, "==SUPPRESS=="):
+                assert "default" in formatter._get_help_string(action), (leaf.prog, action.dest)
+
+
+def test_renamed_options_keep_their_old_spellings(bad):
+    """The same thing has one name everywhere; the old spellings stay as aliases."""
+    from nerfrpn_jax.cli import build_parser
+
+    parser = build_parser()
+    for new, old in (("--holdout-every", "--test-every"),):
+        a = parser.parse_args(["data", "synth", "--out", "x", "--num-scenes", "1", new, "3"])
+        b = parser.parse_args(["data", "synth", "--out", "x", "--num-scenes", "1", old, "3"])
+        assert a.test_every == b.test_every == 3
+    a = parser.parse_args(["data", "validate", "--root", "r", "--split-file", "s"])
+    assert a.data_root == "r"
+    a = parser.parse_args(["nerf", "import-ngp", "--ngp", "s.ingp", "--out", "o.npz", "--n-dirs", "4"])
+    b = parser.parse_args(["nerf", "import-ngp", "s.ingp", "--out", "o.npz", "--max-dirs", "4"])
+    assert (a.ngp, a.n_dirs) == (b.snapshot, b.n_dirs) == ("s.ingp", 4)

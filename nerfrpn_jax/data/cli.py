@@ -68,7 +68,8 @@ def register(subparsers) -> None:
         "--fov", type=argtypes.float_range(1.0, 179.0), default=70.0, help="horizontal field of view in degrees (default 70)"
     )
     synth.add_argument(
-        "--test-every", type=argtypes.count, default=8, help="hold out every n-th general view (default 8; 0: none)"
+        "--holdout-every", "--test-every", dest="test_every", type=argtypes.count, default=8,
+        help="hold out every n-th general view (default 8; 0: none)"
     )
     synth.add_argument("--no-depth", action="store_true", help="do not write depth PNGs")
     synth.add_argument(

@@ -126,13 +126,15 @@ def register(subparsers) -> None:
                     "(RGB averaged over directions on a sphere). Default box: the occupied cells "
                     "of the snapshot's density grid, else its aabb cube.",
     )
-    imp.add_argument("snapshot", help="instant-ngp snapshot (.msgpack or .ingp)")
+    imp.add_argument("snapshot", nargs="?", default=None, help="instant-ngp snapshot (.msgpack or .ingp)")
+    imp.add_argument("--ngp", default=None, metavar="SNAPSHOT",
+                     help="the snapshot, as `detect --ngp` names it (instead of the positional)")
     imp.add_argument("--out", required=True, help="output features .npz")
     _grid_args(imp)
     imp.add_argument("--bbox-min", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
                      help="world box to sample (metres, scene frame)")
     imp.add_argument("--bbox-max", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"))
-    imp.add_argument("--n-dirs", type=argtypes.positive_int, default=32,
+    imp.add_argument("--max-dirs", "--n-dirs", dest="n_dirs", type=argtypes.positive_int, default=32,
                      help="directions on the sphere (default 32)")
     imp.add_argument("--transforms", default=None,
                      help="the capture's transforms.json (or its folder): its instant-ngp frame (scale, "
@@ -421,6 +423,9 @@ def run_import(args) -> int:
     from nerfrpn_jax.nerf.grid_export import occupied_box, write_features
 
     files.check_output_file(args.out, suffixes=(".npz",))
+    if (args.snapshot is None) == (args.ngp is None):
+        raise InputError("give the snapshot once: `nerf import-ngp SNAPSHOT` or `--ngp SNAPSHOT`")
+    args.snapshot = args.snapshot or args.ngp
     snap = ngp_snapshot.import_snapshot(args.snapshot)
     print(f"{args.snapshot}: layout {snap.info['layout_matched']} (checked "
           f"{snap.info['layouts_checked']}), per_level_scale {snap.info['per_level_scale']:.6f} "

@@ -47,6 +47,8 @@ def register(subparsers) -> None:
             "tensorboard/ and checkpoints/{latest,best} under --workdir."
         ),
         epilog=(
+            "example:\n  nerfrpn train --config configs/synth_fcos_tiny.py --workdir runs/tiny "
+            "--config.data.root=data/synth\n"
             "Config overrides: --config.KEY=VALUE, e.g. --config.optim.lr=1e-4 "
             "--config.data.root=data/front3d --config.train.num_steps=100. Presets: "
             "--config configs/fcos_vgg19.py:hypersim (front3d, hypersim, scannet)."
