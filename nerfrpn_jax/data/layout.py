@@ -118,6 +118,31 @@ def labels_path(root, name: str) -> Path:
     return Path(root) / LABELS_DIR / f"{name}.json"
 
 
+def scene_location(path) -> tuple[Path, str] | None:
+    """(root, name) when ``path`` is ``ROOT/features/NAME.npz`` (this layout), else None."""
+    path = Path(path)
+    if path.suffix == ".npz" and path.parent.name == FEATURES_DIR:
+        return path.parent.parent, path.stem
+    return None
+
+
+def read_grid_frame(path, what: str = "--bbox-from") -> GridFrame:
+    """The `GridFrame` of a features file without reading its grid into alpha: bbox_min,
+    bbox_max (metres) and the resolution key or the (W, L, H, 4) rgbsigma's shape."""
+    data = files.read_npz(path, what, required=("bbox_min", "bbox_max"), error=DatasetError)
+    lo, hi = np.asarray(data["bbox_min"], np.float64), np.asarray(data["bbox_max"], np.float64)
+    if "resolution" in data:
+        res = tuple(int(v) for v in np.asarray(data["resolution"]).reshape(-1))
+    elif "rgbsigma" in data and data["rgbsigma"].ndim == 4:
+        res = tuple(data["rgbsigma"].shape[:3])
+    else:
+        raise DatasetError(f"{what} {path}: needs a resolution key or a (W, L, H, 4) rgbsigma")
+    try:
+        return GridFrame(tuple(lo), tuple(hi), res)
+    except ValueError as e:
+        raise DatasetError(f"{what} {path}: {e}") from e
+
+
 def check_scene_name(name: str) -> str:
     """``name`` if it is a plain file stem (no directory part), else ValueError."""
     if not isinstance(name, str) or not name or name != Path(name).name or name in (".", ".."):
@@ -361,14 +386,19 @@ def load_scene(root, name: str, *, density: str | None = None, delta: float = 0.
     if not fpath.is_file():
         raise MissingFileError(f"{fpath}: features file not found (scene {name!r})")
     scene = load_features(fpath, density=density, delta=delta)
-    resolution = scene.resolution
-    obb_file = obb_path(root, name)
-    boxes = _check_boxes(_load_npy(obb_file, required=True), resolution, str(obb_file))
+    boxes, categories = load_ground_truth(root, name, scene.resolution)
     aabb = _load_npy(aabb_path(root, name), required=False)
     if aabb is not None:
         aabb = _check_aabb(aabb, len(boxes), aabb_path(root, name))
-    categories = _load_labels(labels_path(root, name), len(boxes))
     return dataclasses.replace(scene, name=name, boxes=boxes, categories=categories, aabb=aabb)
+
+
+def load_ground_truth(root, name: str, resolution) -> tuple[np.ndarray, list[str] | None]:
+    """The checked (N, 7) voxel boxes of a scene (``obb/``) and its categories (``labels/``,
+    None without a file), for a grid of ``resolution``; the features file is not read."""
+    obb_file = obb_path(root, name)
+    boxes = _check_boxes(_load_npy(obb_file, required=True), resolution, str(obb_file))
+    return boxes, _load_labels(labels_path(root, name), len(boxes))
 
 
 def _resolve_density_mode(recorded, requested: str | None, fpath: Path) -> str:

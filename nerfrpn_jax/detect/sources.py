@@ -74,16 +74,6 @@ class FieldInput:
     source: str = ""
 
 
-def dataset_location(path) -> tuple[Path, str] | None:
-    """(root, name) when ``path`` is ROOT/features/NAME.npz, else None."""
-    from nerfrpn_jax.data import layout
-
-    path = Path(path)
-    if path.suffix == ".npz" and path.parent.name == layout.FEATURES_DIR:
-        return path.parent.parent, path.stem
-    return None
-
-
 def grid_from_features(path, density: str | None = None) -> GridInput:
     """A features .npz as a `GridInput` (module doc).
 
@@ -102,7 +92,7 @@ def grid_from_features(path, density: str | None = None) -> GridInput:
     path = Path(path)
     if not path.is_file():
         raise layout.MissingFileError(f"{path}: features file not found")
-    where = dataset_location(path)
+    where = layout.scene_location(path)
     if where is not None and layout.obb_path(*where).is_file():
         scene = layout.load_scene(where[0], where[1], density=density)
         return GridInput(scene.name, scene.grid(), scene.frame, scene.density_mode, scene.boxes, str(path))
@@ -112,33 +102,15 @@ def grid_from_features(path, density: str | None = None) -> GridInput:
 
 
 def reference_grid(path) -> tuple[GridFrame, np.ndarray | None]:
-    """The GridFrame of a features file (bbox_min, bbox_max and resolution or the
-    rgbsigma shape), and its ground truth when it lies in a dataset with an obb file."""
+    """The GridFrame of a features file (`layout.read_grid_frame`), and its ground truth when
+    it lies in a dataset with an obb file."""
     from nerfrpn_jax.data import layout
 
-    path = Path(path)
-    if not path.is_file():
-        raise layout.MissingFileError(f"{path}: --bbox-from file not found")
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            keys = set(data.files)
-            missing = {"bbox_min", "bbox_max"} - keys
-            if missing:
-                raise layout.DatasetError(f"{path}: --bbox-from file lacks {', '.join(sorted(missing))}")
-            lo, hi = np.asarray(data["bbox_min"], np.float64), np.asarray(data["bbox_max"], np.float64)
-            if "resolution" in keys:
-                res = tuple(int(v) for v in np.asarray(data["resolution"]).reshape(-1))
-            elif "rgbsigma" in keys and data["rgbsigma"].ndim == 4:
-                res = tuple(data["rgbsigma"].shape[:3])
-            else:
-                raise layout.DatasetError(f"{path}: needs a resolution key or a (W, L, H, 4) rgbsigma")
-    except (OSError, EOFError) as e:
-        raise layout.DatasetError(f"{path}: cannot read --bbox-from file ({e})") from e
-    frame = GridFrame(tuple(lo), tuple(hi), res)
+    frame = layout.read_grid_frame(path)
+    where = layout.scene_location(path)
     gt = None
-    where = dataset_location(path)
     if where is not None and layout.obb_path(*where).is_file():
-        gt = layout.load_scene(where[0], where[1]).boxes
+        gt = layout.load_ground_truth(*where, frame.resolution)[0]
     return frame, gt
 
 

@@ -349,30 +349,14 @@ def _grid_from(args, default_box):
 
 
 def _read_reference_grid(path):
-    import numpy as np
-
-    from nerfrpn_jax import files
-    from nerfrpn_jax.boxes import GridFrame
+    """(GridFrame, boxes or None, categories or None) of a --bbox-from features file."""
     from nerfrpn_jax.data import layout
-    from nerfrpn_jax.nerf.grid_export import features_location
 
-    data = files.read_npz(path, "--bbox-from", required=("bbox_min", "bbox_max"))
-    lo, hi = np.asarray(data["bbox_min"], np.float64), np.asarray(data["bbox_max"], np.float64)
-    if "resolution" in data:
-        res = tuple(int(v) for v in np.asarray(data["resolution"]).reshape(-1))
-    elif "rgbsigma" in data and data["rgbsigma"].ndim == 4:
-        res = tuple(data["rgbsigma"].shape[:3])
-    else:
-        raise InputError(f"--bbox-from {path}: has neither resolution nor a (W, L, H, 4) rgbsigma")
-    grid = GridFrame(tuple(lo), tuple(hi), res)
-    boxes = categories = None
-    root, name = features_location(path)
-    if root is not None and os.path.isfile(layout.obb_path(root, name)):
-        boxes = np.load(layout.obb_path(root, name))
-        labels = layout.labels_path(root, name)
-        if os.path.isfile(labels):
-            with open(labels) as f:
-                categories = json.load(f)
+    grid = layout.read_grid_frame(path)
+    where = layout.scene_location(path)
+    if where is None or not layout.obb_path(*where).is_file():
+        return grid, None, None
+    boxes, categories = layout.load_ground_truth(*where, grid.resolution)
     return grid, boxes, categories
 
 

@@ -3,8 +3,7 @@
 * `occupied_box`: the world box (metres) an instant-ngp snapshot's density grid marks occupied;
 * `write_features`: a sampled (W, L, H, 4) grid written as a features ``.npz`` of the
   released layout (`nerfrpn_jax.data.layout.save_scene`), inside a dataset when the path is
-  ``ROOT/features/NAME.npz`` (`features_location`), else as one file;
-* `features_location`: (root, name) of a ``ROOT/features/NAME.npz`` path.
+  ``ROOT/features/NAME.npz`` (`nerfrpn_jax.data.layout.scene_location`), else as one file.
 """
 
 from __future__ import annotations
@@ -34,16 +33,6 @@ def occupied_box(snap):
     return frame.world_aabb()
 
 
-def features_location(path):
-    """(root, name) when ``path`` is ROOT/features/NAME.npz, else (None, None)."""
-    from nerfrpn_jax.data import layout
-
-    parent = os.path.dirname(os.path.abspath(path))
-    if os.path.basename(parent) == layout.FEATURES_DIR and path.endswith(".npz"):
-        return os.path.dirname(parent), os.path.basename(path)[: -len(".npz")]
-    return None, None
-
-
 def write_features(out, rgbsigma, grid, density_mode, boxes=None, categories=None, extra=None) -> str:
     """Writes a sampled grid with `layout.save_scene` (see `nerf sample --help`).
 
@@ -61,10 +50,10 @@ def write_features(out, rgbsigma, grid, density_mode, boxes=None, categories=Non
     from nerfrpn_jax.data import layout
 
     boxes = np.zeros((0, 7), np.float32) if boxes is None else boxes
-    root, name = features_location(out)
+    where = layout.scene_location(out)
     kwargs = dict(density=density_mode, categories=categories, extra=extra)
-    if root is not None:
-        return str(layout.save_scene(root, name, rgbsigma, grid.bbox_min, grid.bbox_max, boxes, **kwargs))
+    if where is not None:
+        return str(layout.save_scene(*where, rgbsigma, grid.bbox_min, grid.bbox_max, boxes, **kwargs))
     if not out.endswith(".npz"):
         raise ValueError(f"--out {out}: expected a .npz path")
     folder = os.path.dirname(os.path.abspath(out))

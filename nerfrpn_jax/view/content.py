@@ -141,7 +141,7 @@ def load_content(
     if proposals is not None and checkpoint is not None:
         raise ValueError("give proposals (a proposals.json) or a checkpoint to detect with, not both")
     path = Path(features)
-    where = sources.dataset_location(path)
+    where = layout.scene_location(path)
     in_dataset = where is not None and layout.obb_path(*where).is_file()
     if gt and not in_dataset:
         expected = layout.obb_path(*where) if where else "ROOT/obb/NAME.npy for a file ROOT/features/NAME.npz"

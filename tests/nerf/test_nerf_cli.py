@@ -36,8 +36,9 @@ def test_render_writes_a_png_and_reports_psnr(run_dir, tmp_path, capsys):
     assert Image.open(out).size == (32, 32)
     assert os.path.isfile(tmp_path / "depth.png")
     assert "PSNR" in capsys.readouterr().out
-    with pytest.raises(ValueError, match="--frame 99"):
-        cli.main(["nerf", "render", "--run", run_dir, "--out", out, "--frame", "99"])
+    capsys.readouterr()
+    assert cli.main(["nerf", "render", "--run", run_dir, "--out", out, "--frame", "99"]) == 2
+    assert "--frame 99" in capsys.readouterr().err
 
 
 def test_sample_and_bbox_from_and_snapshot_round_trip(run_dir, tmp_path):
@@ -71,9 +72,9 @@ def test_sample_and_bbox_from_and_snapshot_round_trip(run_dir, tmp_path):
     np.testing.assert_allclose(density_to_alpha(grid[..., 3], "alpha"), sampled.alpha, atol=2e-3)
 
 
-def test_bad_arguments_are_reported(run_dir, tmp_path):
-    with pytest.raises(ValueError, match="--enlarge cannot be combined"):
-        cli.main(["nerf", "sample", "--run", run_dir, "--out", str(tmp_path / "a.npz"),
-                  "--bbox-from", str(tmp_path / "x.npz"), "--enlarge", "0.1"])
-    with pytest.raises(ValueError, match="not a run folder"):
-        cli.main(["nerf", "sample", "--run", str(tmp_path), "--out", str(tmp_path / "a.npz")])
+def test_bad_arguments_are_reported(run_dir, tmp_path, capsys):
+    assert cli.main(["nerf", "sample", "--run", run_dir, "--out", str(tmp_path / "a.npz"),
+                     "--bbox-from", str(tmp_path / "x.npz"), "--enlarge", "0.1"]) == 2
+    assert "--enlarge cannot be combined" in capsys.readouterr().err
+    assert cli.main(["nerf", "sample", "--run", str(tmp_path), "--out", str(tmp_path / "a.npz")]) == 2
+    assert "not a run folder" in capsys.readouterr().err

@@ -35,12 +35,12 @@ def test_import_with_the_capture_it_was_trained_on(tmp_path):
         assert (f["bbox_max"] - f["bbox_min"]).max() < 4.5
 
 
-def test_import_refuses_a_capture_in_another_frame(tmp_path):
+def test_import_refuses_a_capture_in_another_frame(tmp_path, capsys):
     # Same numbers with the offset read in the cycled order: the bug this check exists for.
     snap = _write(tmp_path / "s.ingp", _snapshot(scale=0.25, offset=(0.25, 0.375, 0.5)), "gzip")
-    with pytest.raises(ValueError, match="not the capture it was trained on"):
-        cli.main(["nerf", "import-ngp", snap, "--out", str(tmp_path / "g.npz"), "--max-res", "8", "--quiet",
-                  "--transforms", _capture_json(tmp_path, aabb=AABB)])
+    assert cli.main(["nerf", "import-ngp", snap, "--out", str(tmp_path / "g.npz"), "--max-res", "8", "--quiet",
+                     "--transforms", _capture_json(tmp_path, aabb=AABB)]) == 2
+    assert "not the capture it was trained on" in capsys.readouterr().err
 
 
 def test_transforms_for_instant_ngp_follow_its_reading_rules(tmp_path):
