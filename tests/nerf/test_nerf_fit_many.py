@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import make_toy_scene
+from tests.nerf.conftest import make_toy_scene
 
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parents[1]
@@ -49,7 +49,7 @@ def _reference_root(root: Path, names) -> Path:
     """A dataset in the released layout with one labelled box per scene and a split file."""
     from nerfrpn_jax.data import layout
 
-    from conftest import BBOX_MAX, BBOX_MIN
+    from tests.nerf.conftest import BBOX_MAX, BBOX_MIN
 
     for name in names:
         box = np.array([[4.0, 4.0, 2.0, 2.0, 3.0, 2.0, 0.3]], np.float32)

@@ -181,7 +181,7 @@ def test_edit_rejects_bad_input_with_one_line(room, capsys):
 @pytest.mark.slow  # renders two 128 x 128 ring views
 def test_edit_an_instant_ngp_snapshot(tmp_path):
     """--ngp: the snapshot becomes a run folder (ring cameras around its cube), edited."""
-    from conftest import tiny_field
+    from tests.pipeline.conftest import tiny_field
     from nerfrpn_jax.boxes import GridFrame
     from nerfrpn_jax.detect.proposals import Proposals, save_proposals
 

@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from conftest import as_float64
+from tests.pipeline.conftest import as_float64
 from nerfrpn_jax.pipeline import graph
 
 TOP_K = 5

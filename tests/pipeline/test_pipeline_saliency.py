@@ -44,5 +44,5 @@ def test_detect_saliency_needs_a_field_and_the_model(tmp_path, capsys):
 
     features = tmp_path / "grid.npz"
     np.savez(features, rgbsigma=np.zeros((8, 8, 8, 4), np.float32), bbox_min=np.zeros(3), bbox_max=np.ones(3))
-    assert main(["detect", "--features", str(features), "--out", str(tmp_path / "o"), "--saliency"]) == 1
+    assert main(["detect", "--features", str(features), "--out", str(tmp_path / "o"), "--saliency"]) == 2
     assert "--saliency needs --nerf-run or --ngp" in capsys.readouterr().err
