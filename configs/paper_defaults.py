@@ -50,7 +50,7 @@ def base_config(preset: str = "front3d") -> ml_collections.ConfigDict:
         reg_loss="iou",  # -log((I + 1) / (U + 1)) on rotated 3D boxes
         reg_weight=1.0,  # lambda of paper eq. 6
         offset_weight=0.0,  # smooth-L1 on the midpoint offsets of rotated GTs (0: the paper's loss)
-        offset_min_yaw_deg=5.0,  # a GT is rotated when its yaw is farther than this from the axes
+        offset_seam_yaw_deg=10.0,  # GTs this close to an axis may match either axis-aligned corner
     ))
     c.anchor = ml_collections.ConfigDict(dict(
         sizes=(8.0, 16.0, 32.0, 64.0),  # voxels, one per level

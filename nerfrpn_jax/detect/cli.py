@@ -71,6 +71,9 @@ def register(subparsers) -> None:
     ev.add_argument("--json", required=True, metavar="OUT.json", help="write the metrics here")
     ev.add_argument("--max-scenes", type=argtypes.positive_int, default=None,
                     help="only the first N scenes of the split")
+    ev.add_argument("--save-proposals", default=None, metavar="DIR",
+                    help="also write every scene's proposals and ground truth here (a new or empty "
+                         "folder, written whole), to recompute any metric later")
     _method_args(ev)
     _progress_args(ev)
     ev.set_defaults(func=run_eval)
@@ -133,11 +136,13 @@ def run_eval(args: argparse.Namespace) -> int:
     from nerfrpn_jax.evaluation import format_table
 
     files.check_output_file(args.json, "--json", suffixes=(".json",))
+    if args.save_proposals is not None:
+        files.check_output_dir(args.save_proposals, "--save-proposals")
     with user_errors():
         method = make_method(args)
         metrics = evaluate_method_on_split(method, args.data_root, args.split_file, args.split,
                                            density=args.density, progress=not args.quiet,
-                                           max_scenes=args.max_scenes)
+                                           max_scenes=args.max_scenes, proposals_dir=args.save_proposals)
     described = metrics["method"]
     what = described.get("checkpoint") or ", ".join(f"{k}={v}" for k, v in described.items() if k != "method")
     print(f"method {args.method} ({what}); {args.data_root}, split {args.split} "
@@ -155,7 +160,8 @@ def run_eval(args: argparse.Namespace) -> int:
             print(f"  {name:<14} GT {row['num_gt']:>4}  AP@0.25 {row['ap_25']:.3f}  AP@0.50 {row['ap_50']:.3f}")
         print(format_confusion(cat["confusion"]))
     files.write_json(args.json, metrics)
-    print(f"wrote {args.json}")
+    print(f"wrote {args.json}" + (f" and the proposals under {args.save_proposals}"
+                                   if args.save_proposals is not None else ""))
     return 0
 
 

@@ -12,16 +12,29 @@ recall_NN_topK, ...) with these keys added: ``method`` (what ran and its options
 ``data_root``, ``split_file``, ``split``, ``density``, ``per_scene`` (name, resolution, GT
 and proposal counts, recall at each threshold, seconds per stage) and ``timing`` (mean
 and median seconds per scene over the stages, compile time apart).
+
+With ``proposals_dir`` every scene's proposals are also written, so that any metric can be
+recomputed without rerunning the method: ``DIR/<scene>/proposals.{json,npz}`` in the format of
+`nerfrpn detect` (`nerfrpn_jax.detect.proposals.save_proposals`; boxes in voxels of the scene's
+grid), the JSON with the scene's ``ground_truth`` (``boxes_voxel`` (M, 7) and ``categories``,
+null without label files), and ``DIR/index.json`` (data root, split, method, scene names). The
+folder is written whole when the evaluation ends, or not at all.
 """
 
 from __future__ import annotations
 
+import contextlib
 import time
 from pathlib import Path
 
 import numpy as np
 
-from nerfrpn_jax.evaluation import PAPER_IOU_THRESHOLDS, PAPER_TOP_KS, evaluate_proposals, threshold_tag
+from nerfrpn_jax.evaluation import (
+    PAPER_IOU_THRESHOLDS,
+    PAPER_TOP_KS,
+    evaluate_proposals,
+    threshold_tag,
+)
 
 
 def _run_seconds(timings: dict) -> float:
@@ -40,6 +53,7 @@ def evaluate_method_on_split(
     iou_thresholds=PAPER_IOU_THRESHOLDS,
     progress: bool = True,
     max_scenes: int | None = None,
+    proposals_dir=None,
 ) -> dict:
     """Detects and scores every scene of a split (module doc).
 
@@ -52,15 +66,14 @@ def evaluate_method_on_split(
       top_ks, iou_thresholds: passed to `evaluate_proposals`.
       progress: tqdm bar.
       max_scenes: evaluate only the first N scenes of the split (None: all).
+      proposals_dir: a new or empty folder for the per-scene proposals (module doc), or None.
 
     Raises:
       ValueError: an unknown split, an empty split, or a scene that cannot be loaded (the
         message names it).
     """
-    from tqdm import tqdm
-
-    from nerfrpn_jax.data.layout import SPLITS, load_scene, load_split
-    from nerfrpn_jax.detect.sources import GridInput
+    from nerfrpn_jax import files
+    from nerfrpn_jax.data.layout import SPLITS, load_split
 
     if split not in SPLITS:
         raise ValueError(f"split must be one of {', '.join(SPLITS)}, found {split!r}")
@@ -69,6 +82,27 @@ def evaluate_method_on_split(
         names = names[: int(max_scenes)]
     if not names:
         raise ValueError(f"{split_file}: split {split!r} lists no scenes")
+    staged = (files.staged_dir(proposals_dir, option="--save-proposals") if proposals_dir is not None
+              else contextlib.nullcontext())
+    with staged as out_dir:
+        metrics = _evaluate(method, data_root, names, density, top_ks, iou_thresholds, progress, split,
+                            out_dir)
+        metrics.update(data_root=str(data_root), split_file=str(split_file), split=split, density=density)
+        if out_dir is not None:
+            files.write_json(out_dir / "index.json", {
+                "data_root": str(data_root), "split_file": str(split_file), "split": split,
+                "density": density, "method": metrics["method"], "scenes": list(names),
+                "files": "<scene>/proposals.json and proposals.npz (nerfrpn_jax.detect.proposals); "
+                         "boxes in voxels of each scene's grid; ground truth in the JSON"})
+    return metrics
+
+
+def _evaluate(method, data_root, names, density, top_ks, iou_thresholds, progress, split, out_dir) -> dict:
+    from tqdm import tqdm
+
+    from nerfrpn_jax.data.layout import load_scene
+    from nerfrpn_jax.detect.proposals import save_proposals
+    from nerfrpn_jax.detect.sources import GridInput
 
     vocabulary = tuple(getattr(method, "categories", ()) or ())
     ids = {name: i + 1 for i, name in enumerate(vocabulary)}
@@ -90,14 +124,18 @@ def evaluate_method_on_split(
             labelled.append((proposals.scores, np.array([ids[c] for c in proposals.categories], np.int64),
                              np.array([ids[c] for c in scene.categories], np.int64), proposals.boxes,
                              scene.boxes))
+        if out_dir is not None:
+            truth = {"boxes_voxel": scene.boxes.tolist(),
+                     "categories": None if scene.categories is None else list(scene.categories)}
+            save_proposals(out_dir / name, proposals, name=name, extra={"ground_truth": truth})
         pred_boxes.append(proposals.boxes)
         pred_scores.append(proposals.scores)
         gt_boxes.append(scene.boxes)
         per_scene.append({
             "name": name,
             "resolution": list(scene.resolution),
-            "num_gt": int(len(scene.boxes)),
-            "num_proposals": int(len(proposals)),
+            "num_gt": len(scene.boxes),
+            "num_proposals": len(proposals),
             "load_s": load_s,
             "timings_s": dict(proposals.timings),
             "seconds": _run_seconds(proposals.timings),
@@ -117,10 +155,6 @@ def evaluate_method_on_split(
     stages = sorted({k for row in per_scene for k in row["timings_s"] if not k.endswith("_compile")})
     metrics.update(
         method=method.describe(),
-        data_root=str(data_root),
-        split_file=str(split_file),
-        split=split,
-        density=density,
         per_scene=per_scene,
         timing={
             "mean_s_per_scene": float(seconds.mean()),

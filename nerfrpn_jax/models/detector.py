@@ -53,7 +53,7 @@ class DetectorConfig:
 
     FCOS head: ``size_ranges`` per level, ``center_radius`` (strides), ``fcos_reg_loss``
     (`losses.IOU_LOSSES`) with weight ``fcos_reg_weight``, ``focal_alpha`` / ``focal_gamma``,
-    the offset term's ``fcos_offset_weight`` and ``fcos_offset_min_yaw_deg`` (`losses.fcos_loss`).
+    the offset term's ``fcos_offset_weight`` and ``fcos_offset_seam_yaw_deg`` (`losses.fcos_loss`).
 
     Both: ``snap_tol`` (`box_coder`); post-processing ``pre_nms_top_k`` (per level),
     ``post_nms_top_k``, ``nms_iou`` (paper 0.1, released scripts 0.3), ``min_size``,
@@ -88,7 +88,7 @@ class DetectorConfig:
     focal_alpha: float = 0.25
     focal_gamma: float = 2.0
     fcos_offset_weight: float = 0.0
-    fcos_offset_min_yaw_deg: float = 5.0
+    fcos_offset_seam_yaw_deg: float = 10.0
     snap_tol: float = box_coder.DEFAULT_SNAP_TOL
     pre_nms_top_k: int = 2500
     post_nms_top_k: int = 2500
@@ -228,7 +228,7 @@ def head_loss(detector: Detector, outputs, batch, key):
     return losses.fcos_loss(cls, box, ctr, valid, targets, reg_loss=c.fcos_reg_loss,
                             reg_weight=c.fcos_reg_weight, focal_alpha=c.focal_alpha,
                             focal_gamma=c.focal_gamma, offset_weight=c.fcos_offset_weight,
-                            offset_min_yaw=math.radians(c.fcos_offset_min_yaw_deg))
+                            offset_seam_yaw=math.radians(c.fcos_offset_seam_yaw_deg))
 
 
 def loss_fn(detector: Detector, params, state, batch, key, train: bool = True):

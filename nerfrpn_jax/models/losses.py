@@ -10,10 +10,9 @@ FCOS RPN (`fcos_loss`): ``L = L_cls + reg_weight * L_reg + L_ctr + offset_weight
 (reg_weight 1.0, offset_weight 0 in the paper). ``L_cls``: sigmoid focal loss (alpha 0.25,
 gamma 2) summed over valid locations / max(num_pos, 1); ``L_reg``: IoU-type loss on boxes
 decoded from the 8 outputs, weighted by the centerness target and divided by its sum; ``L_ctr``:
-centerness BCE summed over positives / max(num_pos, 1); ``L_off``: smooth L1 (beta 1/9) of the
-raw midpoint offsets against their targets, summed over the two, at the positives whose GT is
-rotated (yaw more than ``offset_min_yaw`` from every axis), weighted and normalised as
-``L_reg``.
+centerness BCE summed over positives / max(num_pos, 1); ``L_off`` (`offset_term`): smooth L1
+(beta 1/9) of the raw midpoint offsets against their targets, summed over the two, at every
+positive, with the seam rule for near-axis GTs (below), weighted and normalised as ``L_reg``.
 Counts are taken over the whole batch, as the reference concatenates its images. As in the
 reference, the FCOS boxes are decoded about the origin in units of the level stride (both
 prediction and target), so the ``+1`` smoothing of the IoU loss acts on stride-unit volumes.
@@ -29,18 +28,22 @@ back into the range.
 
 Why ``L_off``. The IoU loss alone does not teach the yaw. For a fixed hull the boxes that touch
 all four hull edges form a loop (yaw modulo pi/2), which the offsets cut open at the axis-aligned
-box: it is both corners (0.5, -0.5) and (-0.5, 0.5) of the range, and a near-axis yaw of either
-sign sits next to one of them. Each corner is a basin of the IoU loss: descending from the
-"wrong" corner ends at a local minimum 18-36 degrees off the target's yaw (4x2, 3x2.5, 2x2 and
-6x1 stride boxes at 15 and 75 degrees, 2000 descent steps of 0.01; experiments/diagnose_yaw.py),
-and the first shipped model's offsets sat next to (-0.5, 0.5) at every positive while 74 % of
-the rotated targets lie on the other side. ``L_off`` is convex in the offsets, so it pulls
-across. Near-axis targets are left out of it on purpose: their offsets flip between the corners
-with the sign of a small tilt, and regressing them would average the two corners into a
-45-degree box; the IoU loss treats both corners alike, so it handles them. Measured on the
-synthetic rooms (experiments/results/yaw_remedies.json), 150 fine-tuning steps with the term
-moved the rotated boxes' median yaw error from 28.5 to 22.8 degrees but the axis-aligned boxes'
-from 2.1 to 19.5 degrees, so ``offset_weight`` stays 0 by default.
+box: it is both corners (0.5, -0.5) and (-0.5, 0.5) of the range (`AXIS_CORNERS`), and a
+near-axis yaw of either sign sits next to one of them. Each corner is a basin of the IoU loss:
+descending from the "wrong" corner ends at a local minimum 18-36 degrees off the target's yaw
+(4x2, 3x2.5, 2x2 and 6x1 stride boxes at 15 and 75 degrees, 2000 descent steps of 0.01;
+experiments/diagnose_yaw.py), and the first shipped model's offsets sat next to (-0.5, 0.5) at
+every positive while 74 % of the rotated targets lie on the other side. ``L_off`` is convex in
+the offsets, so it pulls across.
+
+The seam rule. A GT within ``offset_seam_yaw`` of an axis has its offsets next to one corner or
+the other with the sign of its tilt, which a detector can barely see: regressing them plainly
+averages the two corners into a 45-degree box (measured: 150 fine-tuning steps with the plain
+term on rotated GTs only took the axis-aligned boxes' median yaw error from 2.1 to 19.5
+degrees, experiments/results/yaw_remedies.json). So for those GTs ``L_off`` is the smaller of
+the distance to their own offsets and the distance to the axis-aligned corner on the other side
+of the seam: a prediction may sit at either corner (the box then is at most
+``offset_seam_yaw`` off), and nothing is averaged. GTs farther from the axes have one target.
 
 IoU-type losses: ``"iou"`` = ``-log((I + 1) / (U + 1))`` (UnitBox with the reference's +1),
 ``"linear_iou"`` = ``1 - IoU``, ``"giou"`` = ``1 - GIoU``, ``"diou"`` = ``1 - DIoU``, all on
@@ -60,8 +63,11 @@ from nerfrpn_jax.boxes import rotated_diou_3d, rotated_giou_3d, rotated_overlap_
 from nerfrpn_jax.models import box_coder, fcos_head
 
 IOU_LOSSES = ("iou", "linear_iou", "giou", "diou")
-# ``offset_min_yaw`` default: 5 degrees, above the generator's wall-aligned tilts (<= 2.9 deg).
-DEFAULT_OFFSET_MIN_YAW = math.radians(5.0)
+# ``offset_seam_yaw`` default: 10 degrees, the yaw error under which a box counts as axis-aligned
+# in the evaluation (`nerfrpn_jax.evaluation`), above the generator's wall-aligned tilts (<= 2.9 deg).
+DEFAULT_OFFSET_SEAM_YAW = math.radians(10.0)
+# (2, 2) the two corners of the offset range (alpha, beta) that decode to the axis-aligned box.
+AXIS_CORNERS = np.array([[0.5, -0.5], [-0.5, 0.5]], np.float32)
 ANCHOR_REG_LOSSES = ("smooth_l1",) + IOU_LOSSES
 
 
@@ -100,6 +106,26 @@ def smooth_l1(diff, beta: float = 1.0 / 9.0):
     """Elementwise smooth L1 (Huber / beta) of a difference: 0.5 x^2 / beta below beta."""
     a = jnp.abs(diff)
     return jnp.where(a < beta, 0.5 * a * a / beta, a - 0.5 * beta)
+
+
+def offset_term(offsets, target_offsets, near_axis, beta: float = 1.0 / 9.0):
+    """Per-location ``L_off`` with the seam rule (module doc).
+
+    Args:
+      offsets: (..., 2) raw predicted midpoint offsets (alpha, beta).
+      target_offsets: (..., 2) the GT's offsets (`box_coder.boxes_to_midpoint`).
+      near_axis: (...) bool, True where the GT is within the seam window of an axis.
+      beta: smooth-L1 beta, offset units.
+
+    Returns:
+      (...) smooth L1 summed over the two offsets, against the target, or where ``near_axis``
+      against the nearer of the target and the axis-aligned corner across the seam from it.
+    """
+    own = jnp.sum(smooth_l1(offsets - target_offsets, beta), axis=-1)
+    near_first = (target_offsets[..., 0] - target_offsets[..., 1] >= 0)[..., None]
+    across = jnp.where(near_first, AXIS_CORNERS[1], AXIS_CORNERS[0])
+    other = jnp.sum(smooth_l1(offsets - across, beta), axis=-1)
+    return jnp.where(near_axis, jnp.minimum(own, other), own)
 
 
 def box_iou_loss(pred, target, kind: str = "iou"):
@@ -153,7 +179,7 @@ _UNIT_BOX = np.array([0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5, -0.5], np.float32)
 def fcos_loss(cls_logits, box, centerness_logits, location_valid, targets, *,
               reg_loss: str = "iou", reg_weight: float = 1.0, focal_alpha: float = 0.25,
               focal_gamma: float = 2.0, offset_weight: float = 0.0,
-              offset_min_yaw: float = DEFAULT_OFFSET_MIN_YAW, offset_beta: float = 1.0 / 9.0):
+              offset_seam_yaw: float = DEFAULT_OFFSET_SEAM_YAW, offset_beta: float = 1.0 / 9.0):
     """The FCOS RPN objective.
 
     Args:
@@ -162,8 +188,8 @@ def fcos_loss(cls_logits, box, centerness_logits, location_valid, targets, *,
       targets: `fcos_targets.fcos_targets` output.
       reg_loss: one of `IOU_LOSSES`.
       offset_weight: weight of ``L_off`` (module doc); 0 is the paper's loss.
-      offset_min_yaw: radians; ``L_off`` covers the positives whose GT yaw is farther than
-        this from every axis (``targets["yaw_from_axis"]``).
+      offset_seam_yaw: radians; GTs this close to an axis (``targets["yaw_from_axis"]``) take
+        the seam rule in ``L_off`` (module doc).
       offset_beta: smooth-L1 beta of ``L_off`` (offset units).
 
     Returns:
@@ -183,10 +209,10 @@ def fcos_loss(cls_logits, box, centerness_logits, location_valid, targets, *,
     per_loc = box_iou_loss(fcos_head.decode_boxes(pred_box, origin, 1.0),
                            fcos_head.decode_boxes(target_box, origin, 1.0), reg_loss) + excess
     reg = _safe_div(jnp.sum(ctr_target * per_loc), jnp.sum(ctr_target))
-    rotated = pos & (targets["yaw_from_axis"] > offset_min_yaw)
-    off_diff = jnp.where(rotated[..., None], box[..., 6:] - targets["box"][..., 6:], 0.0)
-    per_loc_off = jnp.sum(smooth_l1(off_diff, offset_beta), axis=-1)
-    off = _safe_div(jnp.sum(jnp.where(rotated, ctr_target * per_loc_off, 0.0)), jnp.sum(ctr_target))
+    raw_offsets = jnp.where(pos[..., None], box, _UNIT_BOX)[..., 6:]
+    near_axis = targets["yaw_from_axis"] <= offset_seam_yaw
+    per_loc_off = offset_term(raw_offsets, target_box[..., 6:], near_axis, offset_beta)
+    off = _safe_div(jnp.sum(jnp.where(pos, ctr_target * per_loc_off, 0.0)), jnp.sum(ctr_target))
     ctr_bce = sigmoid_bce(centerness_logits, ctr_target)
     ctr = jnp.sum(jnp.where(pos, ctr_bce, 0.0)) / num_pos
     total = cls + reg_weight * reg + ctr + offset_weight * off

@@ -54,7 +54,7 @@ def detector_options(config) -> dict:
         focal_alpha=f.focal_alpha,
         focal_gamma=f.focal_gamma,
         fcos_offset_weight=f.get("offset_weight", 0.0),  # absent from configs saved before it
-        fcos_offset_min_yaw_deg=f.get("offset_min_yaw_deg", 5.0),
+        fcos_offset_seam_yaw_deg=f.get("offset_seam_yaw_deg", 10.0),
         pre_nms_top_k=p.pre_nms_top_k,
         post_nms_top_k=p.post_nms_top_k,
         nms_iou=p.nms_iou,

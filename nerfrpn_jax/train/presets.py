@@ -70,7 +70,7 @@ SCHEMA = {
     "model": ("head", "backbone", "backbone_kwargs", "fpn_channels", "head_convs", "lowering",
               "mixed_precision", "remat"),
     "fcos": ("size_ranges", "center_radius", "focal_alpha", "focal_gamma", "reg_loss", "reg_weight",
-             "offset_weight", "offset_min_yaw_deg"),
+             "offset_weight", "offset_seam_yaw_deg"),
     "anchor": ("sizes", "pos_iou", "neg_iou", "num_samples", "positive_fraction", "reg_loss",
                "smooth_l1_beta", "reg_weight"),
     "postprocess": ("pre_nms_top_k", "post_nms_top_k", "nms_iou", "min_size", "score_threshold"),

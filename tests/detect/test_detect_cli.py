@@ -41,8 +41,9 @@ def dataset(tmp_path_factory):
 def test_eval_threshold_matches_evaluate_proposals(dataset, tmp_path, capsys):
     root, split = dataset
     out = tmp_path / "metrics.json"
+    saved = tmp_path / "proposals"
     rc = main(["eval", "--data-root", str(root), "--split-file", str(split), "--split", "test",
-               "--json", str(out), "--method", "threshold", "--quiet"])
+               "--json", str(out), "--method", "threshold", "--quiet", "--save-proposals", str(saved)])
     assert rc == 0
     text = capsys.readouterr().out
     assert "Recall, top 2500" in text and "AP, top 2500" in text and "room_2" in text
@@ -62,6 +63,25 @@ def test_eval_threshold_matches_evaluate_proposals(dataset, tmp_path, capsys):
                 "num_proposals"):
         assert metrics[key] == pytest.approx(direct[key]), key
     assert metrics["recall_50"] > 0.5  # the baseline finds most solids
+
+    # --save-proposals: the same metrics recomputed from the files alone.
+    index = json.loads((saved / "index.json").read_text())
+    assert index["scenes"] == ["room_0", "room_1", "room_2"] and index["method"]["method"] == "threshold"
+    boxes, scores, gts = [], [], []
+    for name in index["scenes"]:
+        with np.load(saved / name / "proposals.npz") as z:
+            boxes.append(z["boxes_voxel"])
+            scores.append(z["scores"])
+        record = json.loads((saved / name / "proposals.json").read_text())
+        gts.append(np.asarray(record["ground_truth"]["boxes_voxel"], np.float32).reshape(-1, 7))
+    again = evaluate_proposals(boxes, scores, gts)
+    for key in ("recall_25", "recall_50", "ap_25", "ap_50", "num_gt"):
+        assert again[key] == pytest.approx(metrics[key]), key
+    # A used folder is refused before any work, and nothing is written.
+    rc = main(["eval", "--data-root", str(root), "--split-file", str(split), "--json", str(tmp_path / "m2.json"),
+               "--method", "threshold", "--quiet", "--save-proposals", str(saved)])
+    assert rc == 2 and "--save-proposals" in capsys.readouterr().err
+    assert not (tmp_path / "m2.json").exists()
 
 
 def test_detect_features_writes_consistent_outputs(dataset, tmp_path, capsys):

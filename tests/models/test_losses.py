@@ -372,11 +372,58 @@ def test_yaw_gradient_at_a_rotated_prediction_of_an_axis_aligned_target(start):
 
 
 def test_offset_term_values():
-    """L_off: smooth L1 (beta 1/9) of the raw offsets at rotated positives only."""
+    """L_off: smooth L1 (beta 1/9) of the raw offsets against the GT's, at every positive; a
+    near-axis GT also accepts the axis-aligned corner across the seam from its offsets."""
     rotated = _one_location(np.array([16.0, 16.0, 8.0, 8.0, 5.0, 6.0, math.radians(30.0)]))
     tilted = _one_location(np.array([16.0, 16.0, 8.0, 8.0, 5.0, 6.0, math.radians(-3.0)]))
-    for targets, expected in ((rotated, (0.3 - 1 / 18) + 4.5 * 0.05**2), (tilted, 0.0)):
-        box = targets["box"].at[..., 6].add(0.3).at[..., 7].add(-0.05)
+    straight = _one_location(np.array([16.0, 16.0, 8.0, 8.0, 5.0, 6.0, 0.0]))
+    near_own = (0.3 - 1 / 18) + 4.5 * 0.05**2
+    cases = (
+        (rotated, rotated["box"][..., 6:] + jnp.array([0.3, -0.05]), near_own),
+        (tilted, tilted["box"][..., 6:] + jnp.array([0.3, -0.05]), near_own),
+        # Axis-aligned GT (offsets (0.5, -0.5)) predicted at the other corner, 0.05 inside it.
+        (straight, jnp.array([[[-0.45, 0.45]]]), 2 * 4.5 * 0.05**2),
+    )
+    for targets, offsets, expected in cases:
+        box = targets["box"].at[..., 6:].set(offsets)
         _, parts = losses.fcos_loss(jnp.zeros((1, 1)), box, jnp.zeros((1, 1)), jnp.ones((1, 1), bool),
                                     targets, offset_weight=2.0)
         assert float(parts["offset"]) == pytest.approx(expected, rel=1e-4)
+    # Past the seam window the GT has one target: the far corner costs its full distance.
+    box = straight["box"].at[..., 6:].set(jnp.array([-0.45, 0.45]))
+    _, parts = losses.fcos_loss(jnp.zeros((1, 1)), box, jnp.zeros((1, 1)), jnp.ones((1, 1), bool), straight,
+                                offset_weight=2.0, offset_seam_yaw=-1.0)
+    assert float(parts["offset"]) == pytest.approx(2 * (0.95 - 1 / 18), rel=1e-4)
+
+
+def _shared_descent(yaws_deg, seam_deg, steps=400, lr=0.01):
+    """One offset pair shared by locations whose GTs differ only in yaw (a detector that cannot
+    tell them apart), descended from near the corner (0.5, -0.5) on the FCOS loss with the offset
+    term; -> per-GT yaw errors, deg."""
+    gts = [np.array([16.0, 16.0, 8.0, 8.0, 5.0, 6.0, math.radians(y)]) for y in yaws_deg]
+    each = [_one_location(g) for g in gts]
+    targets = {k: jnp.concatenate([t[k] for t in each], axis=1) for k in each[0]}
+    n = len(gts)
+
+    def loss(offsets):
+        box = targets["box"].at[..., 6:].set(jnp.broadcast_to(offsets, (1, n, 2)))
+        return losses.fcos_loss(jnp.zeros((1, n)), box, jnp.zeros((1, n)), jnp.ones((1, n), bool), targets,
+                                offset_weight=1.0, offset_seam_yaw=math.radians(seam_deg))[0]
+
+    grad = jax.jit(jax.grad(loss))
+    offsets = jnp.asarray([0.45, -0.45])
+    for _ in range(steps):
+        offsets = offsets - lr * grad(offsets)
+    return [_decoded_yaw_error_deg(offsets, {"box": t["box"]}, g) for t, g in zip(each, gts)]
+
+
+def test_seam_rule_keeps_near_axis_boxes_within_their_tilt():
+    """What the seam rule buys (losses module doc): near-axis GTs on both sides of the seam that
+    the detector cannot tell apart (one tilted 7 degrees, two tilted -3). Regressed plainly, the
+    shared offsets follow the 7-degree GT's and the other two are 11+ degrees off; with the seam
+    rule the -3-degree GTs accept the axis-aligned corner, and no box is off by more than the
+    largest tilt."""
+    plain = _shared_descent([7.0, -3.0, -3.0], seam_deg=0.0)
+    seam = _shared_descent([7.0, -3.0, -3.0], seam_deg=10.0)
+    assert max(plain) > 10.0, plain
+    assert max(seam) < 7.0, seam
