@@ -22,7 +22,7 @@ demo: $(STAMP)
 	$(PY) -m nerfrpn_jax.demo --out demo_out
 
 test: $(STAMP)
-	$(PY) -m pytest -q -n $(PYTEST_WORKERS) tests
+	$(PY) -m pytest -q -n $(PYTEST_WORKERS) --dist loadgroup tests
 
 bench: $(STAMP)
 	for b in experiments/bench_*.py; do $(PY) $$b || exit 1; done

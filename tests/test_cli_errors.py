@@ -1,9 +1,12 @@
 """Bad input through the real `nerfrpn` entry point: one line naming what is wrong, never a traceback.
 
-Each case runs ``python -m nerfrpn_jax.cli ARGS`` in a subprocess on tiny files made once per
-session (`bad`), and asserts the exit status, that stderr has no "Traceback", and that the
-message names the file, key or option at fault (every fragment of ``expect``). Placeholders in
-ARGS and ``expect`` are keys of `bad` (``{npz_truncated}``, ``{root}``, ...).
+Each case runs ``nerfrpn ARGS`` on tiny files made once per session (`bad`), and asserts the exit
+status, that the output has no "Traceback", and that the message names the file, key or option
+at fault (every fragment of ``expect``). Placeholders in ARGS and ``expect`` are keys of `bad`
+(``{npz_truncated}``, ``{root}``, ...). The cases share one subprocess (tests/cli_batch.py: the
+CLI's `main`, output captured, one interpreter start); a few also run as
+``python -m nerfrpn_jax.cli ARGS`` processes of their own, for the real exit status and stderr.
+The cases are one xdist group (``--dist loadgroup`` in the Makefile), so the batch runs once.
 """
 
 from __future__ import annotations
@@ -321,14 +324,42 @@ def _fill(text: str, paths: dict[str, str]) -> str:
     return text.format(**paths)
 
 
-@pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
-def test_bad_input_gets_one_clear_line(case, bad):
-    result = run_cli(_fill(case.args, bad).split())
-    message = result.stderr if case.stream == "err" else result.stdout
-    assert "Traceback" not in result.stderr + result.stdout, result.stderr
-    assert result.returncode == case.status, (result.returncode, result.stderr, result.stdout)
+@pytest.fixture(scope="session")
+def batch(bad, tmp_path_factory) -> dict[str, dict]:
+    """Every case through tests/cli_batch.py in one subprocess: id -> status, stdout, stderr."""
+    d = tmp_path_factory.mktemp("cli_batch")
+    (d / "cases.json").write_text(json.dumps({c.id: _fill(c.args, bad).split() for c in CASES}))
+    env = {**os.environ, "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    env.pop("NERFRPN_DEBUG", None)
+    subprocess.run([sys.executable, str(REPO / "tests" / "cli_batch.py"), str(d / "cases.json"),
+                    str(d / "results.json")], check=True, timeout=900, env=env, cwd=REPO)
+    return json.loads((d / "results.json").read_text())
+
+
+def _check(case: Case, bad: dict, status: int, stdout: str, stderr: str) -> None:
+    message = stderr if case.stream == "err" else stdout
+    assert "Traceback" not in stderr + stdout, stderr
+    assert status == case.status, (status, stderr, stdout)
     for fragment in case.expect:
         assert _fill(fragment, bad) in message, (fragment, message)
+
+
+@pytest.mark.xdist_group("cli_errors")
+@pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
+def test_bad_input_gets_one_clear_line(case, bad, batch):
+    result = batch[case.id]
+    _check(case, bad, result["status"], result["stdout"], result["stderr"])
+
+
+OWN_PROCESS = ("validate-truncated-split", "detect-alpha-read-as-ngp-exp", "train-unknown-override",
+               "nerf-fit-no-frames")
+
+
+@pytest.mark.parametrize("case_id", OWN_PROCESS)
+def test_bad_input_in_a_process_of_its_own(case_id, bad):
+    case = next(c for c in CASES if c.id == case_id)
+    result = run_cli(_fill(case.args, bad).split())
+    _check(case, bad, result.returncode, result.stdout, result.stderr)
 
 
 def test_cases_are_many_and_distinct():

@@ -16,6 +16,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 def _start(args: list[str]) -> subprocess.Popen:
     env = {**os.environ, "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)  # these cases interrupt a real compile (tests/conftest.py)
     return subprocess.Popen([sys.executable, "-m", "nerfrpn_jax.cli", *args], cwd=REPO, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
