@@ -36,6 +36,7 @@ from nerfrpn_jax import files
 from nerfrpn_jax.errors import MissingInputError
 from nerfrpn_jax.boxes import BOX_DIM, axis_aligned_hull
 from nerfrpn_jax.nerf import edit as edit_lib
+from nerfrpn_jax.nerf import field as field_lib
 from nerfrpn_jax.nerf import fit_config, occupancy, rays, run_folder, views
 from nerfrpn_jax.nerf import step as nerf_step
 from nerfrpn_jax.nerf.render import RenderConfig
@@ -107,9 +108,13 @@ def field_occupancy(params, field_config, occ_config: occupancy.OccupancyConfig,
     """The occupancy grid of a field: per cell the max density of `OCCUPANCY_UPDATES` jittered
     evaluations (`occupancy.update` with decay 1 over every cell, from an empty grid).
 
-    With ``previous`` and ``boxes_world``, only the cells touching the boxes take the new
-    values; the others keep the previous grid's (a fitted run's grid stays as trained).
+    With ``previous`` and ``boxes_world``, only the cells touching the boxes are evaluated (the
+    same way) and take the new values; the others keep the previous grid's (a fitted run's
+    grid stays as trained).
     """
+    if previous is not None:
+        return _reevaluate_cells(params, field_config, occ_config, previous,
+                                 _cells_touching(previous, boxes_world), seed)
     g = occ_config.resolution
     empty = occupancy.OccupancyGrid(jnp.zeros((g, g, g), jnp.float32), jnp.zeros((g, g, g), bool),
                                     jnp.zeros((g, g, g), jnp.float32), jnp.asarray(bbox_min, jnp.float32),
@@ -119,11 +124,28 @@ def field_occupancy(params, field_config, occ_config: occupancy.OccupancyConfig,
     fresh = empty
     for key in jax.random.split(jax.random.PRNGKey(seed), OCCUPANCY_UPDATES):
         fresh = step(key, fresh, params)
-    if previous is None:
-        return fresh
-    touched = jnp.asarray(_cells_touching(previous, boxes_world))
-    density = jnp.where(touched, fresh.density, previous.density)
-    recent = jnp.where(touched, fresh.recent, previous.recent)
+    return fresh
+
+
+def _reevaluate_cells(params, field_config, occ_config, previous: occupancy.OccupancyGrid, cells, seed):
+    """``previous`` with the cells where ``cells`` (G, G, G) bool is true set to the max density of
+    `OCCUPANCY_UPDATES` jittered evaluations (``recent``: the last one), and ``occupied``
+    recomputed as in `occupancy.update` (only those cells are evaluated, not the whole grid)."""
+    g = previous.occupied.shape[0]
+    flat = jnp.asarray(np.flatnonzero(cells), jnp.int32)
+    if flat.size == 0:
+        return previous
+    ijk = jnp.stack(jnp.unravel_index(flat, (g, g, g)), axis=-1).astype(jnp.float32)
+    lo, hi = jnp.asarray(previous.bbox_min, jnp.float32), jnp.asarray(previous.bbox_max, jnp.float32)
+
+    @jax.jit
+    def densities(key, p):
+        points = lo + (ijk + jax.random.uniform(key, ijk.shape)) / g * (hi - lo)
+        return field_lib.geometry(jax.lax.stop_gradient(p), field_config, points)[0]
+
+    sigmas = [densities(key, params) for key in jax.random.split(jax.random.PRNGKey(seed), OCCUPANCY_UPDATES)]
+    density = jnp.asarray(previous.density).reshape(-1).at[flat].set(jnp.max(jnp.stack(sigmas), axis=0)).reshape(g, g, g)
+    recent = jnp.asarray(previous.recent).reshape(-1).at[flat].set(sigmas[-1]).reshape(g, g, g)
     threshold = jnp.minimum(occ_config.threshold, density.mean())
     return previous._replace(density=density, recent=recent, occupied=density > threshold)
 
@@ -133,7 +155,6 @@ def write_run(run_dir, config: dict, cameras: dict, params, grid: occupancy.Occu
     """Writes a run folder of `nerfrpn nerf fit` (`nerfrpn_jax.nerf.run_folder`) (``config.json`` last, so a folder
     without it is never taken for a run): the checkpoint holds ``params``, ``grid`` and a
     fresh optimizer state (an edited field is not trained further from its moments)."""
-    from nerfrpn_jax.nerf import field as field_lib
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     field_config = field_lib.FieldConfig.from_dict(config["field"])
