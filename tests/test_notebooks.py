@@ -12,7 +12,7 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 NOTEBOOKS = REPO / "notebooks"
-NAMES = ("01_quickstart", "02_your_nerf", "03_training")
+NAMES = ("01_quickstart", "02_your_nerf", "03_training", "04_editing")
 
 # Files each notebook promises under its WORK folder.
 PROMISED = {
@@ -27,6 +27,10 @@ PROMISED = {
                      "detect_grid/topdown.png"],
     "03_training": ["rooms/synth_split.npz", "run/config.json", "run/train.log", "run/eval.json",
                     "detect/proposals.json", "detect/topdown.png"],
+    "04_editing": ["room/features/synth_00000.npz", "nerf_run/config.json", "before/proposals.json",
+                   "before/topdown.png", "edited/config.json", "edited/cameras.json", "edited/edit.json",
+                   "edited/before_after.png", "after/proposals.json", "after/topdown.png",
+                   "boxes_before_after.png"],
 }
 
 
@@ -93,3 +97,7 @@ def test_runs_at_quick_size(name, tmp_path, quick_env):
     for f in PROMISED[name]:
         if f.endswith("proposals.json"):
             assert "proposals" in json.loads((work / f).read_text())
+    if name == "04_editing":  # the edited run folder's field removes the one chosen proposal's box
+        edit = json.loads((work / "edited/edit.json").read_text())
+        field = json.loads((work / "edited/config.json").read_text())["field"]
+        assert edit["removed_ids"] == [0] and len(field["removed_boxes"]) == 1
