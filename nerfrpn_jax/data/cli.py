@@ -3,7 +3,8 @@
   nerfrpn data synth --out OUT --num-scenes N --seed S --max-res R [--images] [--preview] [--corrupt SPEC]
   nerfrpn data validate --data-root DIR --split-file F [--density MODE] [--json]
   nerfrpn data merge --out OUT --source DIR[,prefix=P][,split=S][,repeat=K] [--source ...] [--copy]
-  nerfrpn data build --out ROOT --num-scenes N --seed S [--max-res R]   (registered by nerf/cli.py)
+  nerfrpn data build --out ROOT --num-scenes N --seed S [--max-res R] [--stop-after STAGE] [multi-process
+                     flags]   (registered by nerf/cli.py)
 
 `synth` and `merge` write their folder whole or not at all (staged beside it, then renamed),
 and refuse a non-empty --out unless --overwrite (which replaces it entirely). `validate` exits 1

@@ -4,16 +4,25 @@ Stages, each under ``root`` (a stage is skipped when its marker exists):
 
 1. ``synth/``: procedural rooms with oracle grids, boxes, labels, split and posed renders
    (`nerfrpn_jax.data.synth.generate.generate_dataset` with images; ``nerfrpn data synth
-   --images``), written whole (`files.staged_dir`); marker ``synth/synth_meta.json``.
-2. ``runs/``: one field per room (`nerfrpn_jax.nerf.fit_many.fit_many` of ``synth/nerf``),
-   resumable per scene and per group checkpoint; marker ``runs/summary.json`` with every
-   scene done.
-3. ``nerf/``: each field sampled on its room's oracle grid, voxel for voxel, with the oracle
-   boxes, labels and split (``--sample-to nerf --bbox-from synth``; per scene, a scene whose
-   features exist is not sampled again), with the split file ``nerf/synth_split.npz``.
-4. ``merged/``: oracle and NeRF grids in one root (`nerfrpn_jax.data.merge.merge_datasets`,
+   --images``), written whole (`files.staged_dir`); marker ``synth/synth_meta.json``, whose
+   config must match the one asked for (else InputError: another --out or the same options).
+2. ``runs/`` and ``nerf/`` ("fit"): one field per room (`nerfrpn_jax.nerf.fit_many.fit_many` of
+   ``synth/nerf``), resumable per scene and per group checkpoint, each field sampled on its
+   room's oracle grid, voxel for voxel, with the oracle boxes, labels and split (``--sample-to
+   nerf --bbox-from synth``; a scene whose features exist is not sampled again), the split file
+   ``nerf/synth_split.npz``; ``runs/summary.json`` must list every scene done.
+3. ``merged/``: oracle and NeRF grids in one root (`nerfrpn_jax.data.merge.merge_datasets`,
    prefixes ``oracle_`` and ``nerf_``, each keeping its split), written whole; marker
    ``merged/merged_split.npz``.
+
+``stop_after`` ("synth" or "fit") ends the build after that stage: e.g. renders made on one
+machine and fitted on a GPU cluster later, or fields fitted without merging; a later call
+without it goes on from there.
+
+Processes. Under ``jax.distributed`` (the flags of ``nerfrpn train``: `nerfrpn_jax.distributed`)
+process 0 alone runs the single-writer stages (synth, merge, the summary and split files),
+every process fits its share of the rooms (fit-many's: scene i to process i % count), and all
+meet at a barrier after each stage, so ``root`` must be one filesystem shared by every host.
 
 It sits in nerf (not data) because it fits fields: data must not import nerf.
 """
@@ -21,13 +30,38 @@ It sits in nerf (not data) because it fits fields: data must not import nerf.
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 from typing import Optional
 
 from nerfrpn_jax import files
+from nerfrpn_jax.errors import InputError
 
 SYNTH_DIR, RUNS_DIR, NERF_DIR, MERGED_DIR = "synth", "runs", "nerf", "merged"
 ORACLE_PREFIX, NERF_PREFIX = "oracle_", "nerf_"
+STOP_AFTER = ("synth", "fit")
+
+
+def _barrier(name: str) -> None:
+    """All processes meet here (a no-op for one process)."""
+    import jax
+
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(f"nerfrpn data build: {name}")
+
+
+def _check_synth(meta_path: str, synth_config) -> None:
+    """InputError when the existing synth stage was made with another config."""
+    with open(meta_path) as f:
+        found = json.load(f).get("config")
+    wanted = json.loads(json.dumps(dataclasses.asdict(synth_config)))
+    if found != wanted:
+        diff = sorted(k for k in set(wanted) | set(found or {}) if (found or {}).get(k) != wanted.get(k))
+        raise InputError(f"{meta_path}: this root's rooms were made with other options ({', '.join(diff)}: "
+                         f"found {[(found or {}).get(k) for k in diff]}, asked {[wanted.get(k) for k in diff]}); "
+                         "use another --out or the same options")
 
 
 def build_dataset(
@@ -43,23 +77,29 @@ def build_dataset(
     views_per_object: int = 4,
     train_overrides: Optional[dict] = None,
     fit_kwargs: Optional[dict] = None,
+    stop_after: Optional[str] = None,
     progress: bool = True,
 ) -> dict:
-    """Runs the stages (module docstring) that are not done yet.
+    """Runs the stages (module docstring) that are not done yet, on every process of the job.
 
     Args:
-      root: output folder.
+      root: output folder (shared by all processes).
       num_scenes, seed, max_res: as ``nerfrpn data synth`` (max_res voxels along each
         grid's longest side; the NeRF grids reuse the oracle grids' frames).
       steps, scenes_per_step: NeRF training steps (None: `TrainConfig`'s) and K of fit-many.
       image_size, views_general, views_per_object: the renders (`ViewConfig`).
       train_overrides: further `TrainConfig` fields; fit_kwargs: further `fit_many` keywords
         (grid, render and occupancy configs).
+      stop_after: None, "synth" or "fit": the last stage to run.
 
     Returns:
-      {"stages": {stage: "done" | "skipped"}, "fit": fit-many summary, "merged": merge
-      summary (or the split counts when skipped)}.
+      {"stages": {stage: "done" | "skipped" | "not run" (after stop_after)}, "process": this
+      process's index, "fit": fit-many's summary (this process's fitted_here; the full summary
+      on every process), "merged": merge summary (or the split counts when skipped), "root",
+      "synth_config"}. A stage another process ran counts as done here.
     """
+    import jax
+
     from nerfrpn_jax.data import layout
     from nerfrpn_jax.data.merge import MERGED_SPLIT, MergeSource, merge_datasets
     from nerfrpn_jax.data.synth.generate import META_FILE, SynthConfig, generate_dataset
@@ -67,36 +107,57 @@ def build_dataset(
     from nerfrpn_jax.nerf import fit_many
     from nerfrpn_jax.nerf.fit_config import TrainConfig
 
+    if stop_after not in (None, *STOP_AFTER):
+        raise InputError(f"--stop-after must be one of {', '.join(STOP_AFTER)}, found {stop_after!r}")
     synth, runs = os.path.join(root, SYNTH_DIR), os.path.join(root, RUNS_DIR)
     nerf, merged = os.path.join(root, NERF_DIR), os.path.join(root, MERGED_DIR)
-    stages = {}
     views = ViewConfig(general=views_general, per_object=views_per_object, size=image_size)
     synth_config = SynthConfig(num_scenes=num_scenes, seed=seed, max_res=max_res, images=True, views=views)
-    if os.path.isfile(os.path.join(synth, META_FILE)):
+    meta = os.path.join(synth, META_FILE)
+    made = os.path.isfile(meta)
+    if made:
+        _check_synth(meta, synth_config)
+    primary = jax.process_index() == 0
+    result = {"root": root, "process": jax.process_index(), "stages": {},
+              "synth_config": dataclasses.asdict(synth_config)}
+    stages = result["stages"]
+    if made:
         stages["synth"] = "skipped"
     else:
-        with files.staged_dir(synth, overwrite=True) as tmp:
-            generate_dataset(tmp, synth_config, progress=progress)
+        if primary:
+            with files.staged_dir(synth, overwrite=True) as tmp:
+                generate_dataset(tmp, synth_config, progress=progress)
         stages["synth"] = "done"
+    _barrier("synth")
+    if stop_after == "synth":
+        return {**result, "stages": {**stages, "fit": "not run", "merge": "not run"}}
 
     config = TrainConfig(**{**({"steps": steps} if steps else {}), **(train_overrides or {})})
-    summary = fit_many.fit_many(
+    fitted = fit_many.fit_many(
         os.path.join(synth, "nerf"), runs, config, scenes_per_step=scenes_per_step,
         sample_to=nerf, bbox_from=synth, progress=progress, **(fit_kwargs or {}),
     )
-    stages["fit+sample"] = "done" if summary.get("fitted_here") else "skipped"
+    _barrier("summary written")  # process 0 writes runs/summary.json after fit-many's own barrier
+    summary = {**files.read_json(os.path.join(runs, fit_many.SUMMARY_FILE)),
+               "fitted_here": fitted["fitted_here"], "diverged_here": fitted["diverged_here"]}
+    result["fit"] = summary
+    stages["fit"] = "done" if fitted["fitted_here"] else "skipped"
     counts = summary.get("status_counts", {})
     if counts.get("done", 0) != summary["n_scenes"]:
         raise RuntimeError(f"{runs}: not every scene was fitted ({counts}); see {fit_many.SUMMARY_FILE}")
-    if os.path.isfile(os.path.join(merged, MERGED_SPLIT)):
+    if stop_after == "fit":
+        return {**result, "stages": {**stages, "merge": "not run"}}
+
+    split_file = os.path.join(merged, MERGED_SPLIT)
+    if os.path.isfile(split_file):
         stages["merge"] = "skipped"
-        split = layout.load_split(os.path.join(merged, MERGED_SPLIT))
-        merge = {"split_file": os.path.join(merged, MERGED_SPLIT), "scenes": {s: len(v) for s, v in split.items()}}
     else:
-        sources = [MergeSource(synth, prefix=ORACLE_PREFIX), MergeSource(nerf, prefix=NERF_PREFIX)]
-        with files.staged_dir(merged, overwrite=True) as tmp:
-            merge = merge_datasets(tmp, sources)
-        merge = {**merge, "split_file": os.path.join(merged, MERGED_SPLIT), "out": merged}
+        if primary:
+            sources = [MergeSource(synth, prefix=ORACLE_PREFIX), MergeSource(nerf, prefix=NERF_PREFIX)]
+            with files.staged_dir(merged, overwrite=True) as tmp:
+                merge_datasets(tmp, sources)
         stages["merge"] = "done"
-    return {"stages": stages, "fit": summary, "merged": merge,
-            "synth_config": dataclasses.asdict(synth_config)}
+    _barrier("merge")
+    split = layout.load_split(split_file)
+    result["merged"] = {"out": merged, "split_file": split_file, "scenes": {s: len(v) for s, v in split.items()}}
+    return result

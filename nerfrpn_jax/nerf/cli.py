@@ -164,13 +164,16 @@ def register(subparsers) -> None:
 
 
 def _register_build(sub) -> None:
+    from nerfrpn_jax.nerf.build_dataset import STOP_AFTER  # light: jax is imported when it runs
+
     build = sub.add_parser(
         "build", help="make a NeRF-sampled dataset from nothing: synth, fit-many, sample, merge",
         description="Generate rooms with renders (ROOT/synth, as `data synth --images`), fit one field per "
                     "room (ROOT/runs, as `nerf fit-many`), sample each field on its oracle grid "
                     "(ROOT/nerf, as `--sample-to ... --bbox-from ROOT/synth`), and merge oracle and NeRF "
                     "grids (ROOT/merged, as `data merge`). Resumable: a finished stage is skipped, "
-                    "fitting resumes per scene.",
+                    "fitting resumes per scene. With several processes (the flags of `nerfrpn train`) "
+                    "process 0 makes the rooms and merges, every process fits its share of the rooms.",
     )
     build.add_argument("--out", required=True, help="dataset root (ROOT)")
     build.add_argument("--num-scenes", type=int, required=True, help="number of rooms")
@@ -181,8 +184,14 @@ def _register_build(sub) -> None:
     build.add_argument("--image-size", type=int, default=128, help="render width = height in pixels")
     build.add_argument("--views-general", type=int, default=100, help="general views per room")
     build.add_argument("--views-per-object", type=int, default=4, help="close-up views per object")
+    build.add_argument("--stop-after", choices=STOP_AFTER, default=None,
+                       help="end after this stage (a later run without it goes on from there)")
     build.add_argument("--quiet", action="store_true", help="no progress bars")
+    from nerfrpn_jax import distributed
+
+    distributed.add_flags(build)
     build.set_defaults(func=run_build)
+
 
 
 def _grid_args(p) -> None:
@@ -228,14 +237,7 @@ def run_fit(args) -> int:
 def run_fit_many(args) -> int:
     import dataclasses
 
-    from nerfrpn_jax import distributed
-    from nerfrpn_jax.errors import InputError
-
-    try:
-        settings = distributed.settings_from_args(args)
-    except ValueError as e:
-        raise InputError(str(e)) from None
-    distributed.initialize(settings)
+    _initialize_distributed(args)
 
     from nerfrpn_jax.nerf import fit_many
     from nerfrpn_jax.nerf.fit_config import DEFAULT_RENDER, TrainConfig
@@ -262,14 +264,30 @@ def run_fit_many(args) -> int:
     return 0 if summary.get("status_counts", {}).get("diverged", 0) == 0 else 3
 
 
+def _initialize_distributed(args) -> None:
+    """`nerfrpn_jax.distributed` from the flags (a bad setting: InputError, exit 2)."""
+    from nerfrpn_jax import distributed
+    from nerfrpn_jax.errors import InputError
+
+    try:
+        settings = distributed.settings_from_args(args)
+    except ValueError as e:
+        raise InputError(str(e)) from None
+    distributed.initialize(settings)
+
+
 def run_build(args) -> int:
+    _initialize_distributed(args)
     from nerfrpn_jax.nerf import build_dataset
 
     summary = build_dataset.build_dataset(
         args.out, num_scenes=args.num_scenes, seed=args.seed, max_res=args.max_res, steps=args.steps,
         scenes_per_step=args.scenes_per_step, image_size=args.image_size, views_general=args.views_general,
-        views_per_object=args.views_per_object, progress=not args.quiet,
+        views_per_object=args.views_per_object, stop_after=args.stop_after, progress=not args.quiet,
     )
+    if "merged" not in summary:
+        print(f"stopped after {args.stop_after} in {args.out}; stages {summary['stages']}")
+        return 0
     merged = summary["merged"]
     print(f"built {args.out}: {merged['scenes']} scenes per split in {merged['split_file']}; "
           f"stages {summary['stages']}")

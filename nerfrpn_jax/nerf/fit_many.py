@@ -270,12 +270,9 @@ def _latest_partial(runs_dir: str, name: str) -> tuple[int, int]:
 
 def _restore(folder: str, step: int, state, grid):
     """The checkpoint at ``step`` of ``folder`` with the structure of (state, grid)."""
-    import orbax.checkpoint as ocp
-
     target = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype),
                           _checkpoint_tree(state, grid))
-    with run_folder._process_local(), run_folder._checkpointer(folder) as manager:
-        tree = manager.restore(step, args=ocp.args.StandardRestore(target))
+    _, tree = run_folder.restore_checkpoint(folder, target, step)
     state = step_lib.TrainState(tree["step"], tree["params"], tree["opt_state"])
     return jax.tree.map(np.asarray, state), jax.tree.map(np.asarray, occupancy.OccupancyGrid(**tree["grid"]))
 

@@ -12,6 +12,7 @@ import contextlib
 import dataclasses
 import json
 import os
+import threading
 from typing import Optional
 
 import jax
@@ -72,34 +73,55 @@ def write_metrics(run_dir: str, metrics: dict) -> None:
     files.write_json(os.path.join(run_dir, METRICS_FILE), metrics)
 
 
-def _checkpointer(run_dir: str):
+def _checkpointer(run_dir: str, owner: int):
+    """An orbax manager of RUN_DIR/checkpoints/ that only process ``owner`` takes part in: its
+    barriers, directory creation and commit are this process's alone (orbax skips a sync
+    whose process set is {this process}), so no other process of the job waits for it."""
     import orbax.checkpoint as ocp
 
-    # A run folder belongs to one process (`nerf fit-many` gives each process its own scenes):
-    # orbax runs as the only, primary process (`_process_local`), no barrier with the others.
-    local = ocp.options.MultiprocessingOptions(primary_host=0, active_processes={0})
+    local = ocp.options.MultiprocessingOptions(primary_host=owner, active_processes={owner})
     options = ocp.CheckpointManagerOptions(max_to_keep=2, enable_async_checkpointing=False,
                                            multiprocessing_options=local)
     return ocp.CheckpointManager(os.path.abspath(os.path.join(run_dir, CHECKPOINT_DIR)), options=options,
                                  item_handlers=ocp.StandardCheckpointHandler(multiprocessing_options=local))
 
 
+_SAVE_LOCK = threading.Lock()
+
+
 @contextlib.contextmanager
-def _process_local():
-    """In a multi-process job, makes orbax see this process as process 0 while it reads or
-    writes a run folder: orbax 0.12 writes numpy arrays only on process 0 and refuses
-    process-local jax arrays, but a run folder is one process's own. A no-op otherwise."""
+def _as_process_zero():
+    """While saving a run folder in a multi-process job, orbax's process index reads 0.
+
+    Why (orbax-checkpoint 0.12.13; no supported option covers it): a run folder belongs to one
+    process (`nerf fit-many` gives each process its own scenes), and orbax has no mode for a
+    process-local checkpoint in a multi-process job. Its options pick who coordinates
+    (``MultiprocessingOptions(primary_host, active_processes)``, used by `_checkpointer`), but
+    the numpy, scalar and string type handlers write their data only where
+    ``multihost.process_index() == 0`` (hard-coded in ``_src/serialization/type_handlers.py``),
+    and the jax.Array handler refuses fully addressable (process-local) arrays when
+    ``jax.process_count() > 1``. Without this, process 1 writes a checkpoint that is committed
+    (commit_success.txt) but holds no arrays, and its restore fails. Reading needs no patch:
+    `load_run` restores with ``primary_host = active_processes = {this process}``.
+
+    Scope: saves only (`save_checkpoint`), synchronous (async checkpointing off, waited for
+    inside), the real function restored in ``finally``. Thread safety: the attribute is
+    process-global, so another thread using orbax during a save would also see index 0; saves
+    are serialised by a lock, and fit-many runs no other orbax work meanwhile. A no-op with one
+    process.
+    """
     if jax.process_count() == 1:
         yield
         return
     from orbax.checkpoint._src.multihost import multihost
 
-    real = multihost.process_index
-    multihost.process_index = lambda: 0
-    try:
-        yield
-    finally:
-        multihost.process_index = real
+    with _SAVE_LOCK:
+        real = multihost.process_index
+        multihost.process_index = lambda: 0
+        try:
+            yield
+        finally:
+            multihost.process_index = real
 
 
 def save_checkpoint(run_dir: str, state: TrainState, grid: occupancy.OccupancyGrid) -> None:
@@ -110,9 +132,22 @@ def save_checkpoint(run_dir: str, state: TrainState, grid: occupancy.OccupancyGr
     tree = jax.device_get(
         {"step": state.step, "params": state.params, "opt_state": state.opt_state, "grid": grid._asdict()}
     )
-    with _process_local(), _checkpointer(run_dir) as manager:
+    with _as_process_zero(), _checkpointer(run_dir, owner=0) as manager:
         manager.save(int(state.step), args=ocp.args.StandardSave(tree), force=True)
         manager.wait_until_finished()
+
+
+def restore_checkpoint(run_dir: str, target, step: Optional[int] = None):
+    """(step, tree) of RUN_DIR/checkpoints/<step> (default the latest; step None and tree None
+    when there is none) with the structure and dtypes of ``target`` (abstract arrays), on this
+    process alone."""
+    import orbax.checkpoint as ocp
+
+    with _checkpointer(run_dir, owner=jax.process_index()) as manager:
+        step = manager.latest_step() if step is None else step
+        if step is None:
+            return None, None
+        return step, manager.restore(step, args=ocp.args.StandardRestore(target))
 
 
 @dataclasses.dataclass
@@ -143,8 +178,6 @@ def _configs_from_json(cfg: dict):
 
 def load_run(run_dir: str) -> Run:
     """Loads the latest checkpoint of a run folder (ValueError if there is none)."""
-    import orbax.checkpoint as ocp
-
     config_path = os.path.join(run_dir, CONFIG_FILE)
     if not os.path.isfile(config_path):
         raise ValueError(f"{run_dir}: not a run folder (no {CONFIG_FILE})")
@@ -164,11 +197,9 @@ def load_run(run_dir: str) -> Run:
         "opt_state": abstract_state.opt_state,
         "grid": abstract_grid._asdict(),
     }
-    with _process_local(), _checkpointer(run_dir) as manager:
-        step = manager.latest_step()
-        if step is None:
-            raise ValueError(f"{run_dir}: no checkpoint in {CHECKPOINT_DIR}/")
-        tree = manager.restore(step, args=ocp.args.StandardRestore(target))
+    step, tree = restore_checkpoint(run_dir, target)
+    if step is None:
+        raise ValueError(f"{run_dir}: no checkpoint in {CHECKPOINT_DIR}/")
     return Run(
         field_config, render_config, train_config, tree["params"],
         occupancy.OccupancyGrid(**tree["grid"]),

@@ -6,9 +6,11 @@
       group checkpoint, run 2 resumes, run 3 finds nothing to do. Samples into OUT/sampled with
       --bbox-from ROOT. Writes OUT/result.json (the three summaries, final params of b_s0 and
       c_s0copy).
-  python fit_many_worker.py process --data DIR --out DIR --process-id I --num-processes N --port P
-      one of N processes on 127.0.0.1 (1 CPU device each) joined through jax.distributed;
-      process 1 then fits its scene c_s0copy with `nerf fit`'s `fit` too (OUT/../single.json).
+  python fit_many_worker.py build --out ROOT --process-id I --num-processes N --port P
+      one of N processes on 127.0.0.1 (1 CPU device each) joined through jax.distributed (the
+      flags of `nerfrpn_jax.distributed`), building a 2-room dataset with `data build` three
+      times (`run_build`); process 1 also fits its room with `nerf fit`'s `fit`
+      (ROOT/../single.json); each process writes ROOT/../result_<I>.json.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 
 STEPS, CHECKPOINT_EVERY, BATCH = 12, 6, 128
 
@@ -89,46 +92,79 @@ def run_devices(args) -> None:
         json.dump(out, f)
 
 
-def run_process(args) -> None:
+def run_build(args) -> None:
+    """2 processes: `data build` stopped after synth, then the rest; process 1 fits its room with
+    `fit.fit` too; then merged/ and one sampled grid are deleted (a crash mid-merge / before a
+    sample) and a rerun redoes only those. Each process writes ROOT/../result_<id>.json."""
+    import dataclasses
+
     from nerfrpn_jax import distributed
 
-    settings = distributed.resolve_settings(
-        coordinator_address=f"127.0.0.1:{args.port}", num_processes=args.num_processes,
-        process_id=args.process_id)
-    distributed.initialize(settings, timeout_s=120)
+    parser = argparse.ArgumentParser()
+    distributed.add_flags(parser)
+    flags = parser.parse_args(["--coordinator-address", f"127.0.0.1:{args.port}",
+                               "--num-processes", str(args.num_processes), "--process-id", str(args.process_id)])
+    distributed.initialize(distributed.settings_from_args(flags), timeout_s=120)
     import jax
+    import numpy as np
+    from jax.experimental import multihost_utils
 
-    from nerfrpn_jax.nerf import fit_many
+    from nerfrpn_jax.nerf import build_dataset as bd
+    from nerfrpn_jax.nerf import fit, fit_many, run_folder
 
     assert jax.process_count() == args.num_processes
-    fit_many.fit_many(args.data, args.out, **tiny(), scenes_per_step=1, progress=False)
-    if args.process_id == 1:  # the single-scene `nerf fit` of its scene, same settings
-        import numpy as np
+    kwargs = tiny()
+    root = args.out
+    build = dict(num_scenes=2, seed=0, max_res=16, scenes_per_step=1, image_size=16, views_general=6,
+                 views_per_object=0, train_overrides=dataclasses.asdict(kwargs.pop("config")), fit_kwargs=kwargs,
+                 progress=False)
+    first = bd.build_dataset(root, stop_after="synth", **build)
+    listing_after_first = sorted(os.listdir(root))
+    second = bd.build_dataset(root, **build)
+    names = fit_many.list_scene_dirs(os.path.join(root, bd.SYNTH_DIR, "nerf"))
 
-        from nerfrpn_jax.nerf import fit, run_folder
+    def mtimes():
+        paths = [os.path.join(bd.SYNTH_DIR, "synth_meta.json"), os.path.join(bd.MERGED_DIR, "merged_split.npz")]
+        paths += [os.path.join(bd.RUNS_DIR, n, run_folder.METRICS_FILE) for n in names]
+        paths += [os.path.join(bd.NERF_DIR, "features", n + ".npz") for n in names]
+        return {p: os.stat(os.path.join(root, p)).st_mtime_ns for p in paths}
 
+    before = mtimes()
+    if args.process_id == 1:  # the single-scene `nerf fit` of this process's room, same settings
         kwargs = tiny()
-        single_dir = os.path.join(os.path.dirname(args.out), "single")
-        metrics = fit.fit(os.path.join(args.data, "c_s0copy"), single_dir, kwargs.pop("config"), progress=False,
-                          **kwargs)
+        single_dir = os.path.join(os.path.dirname(root), "single")
+        name = names[1]
+        metrics = fit.fit(os.path.join(root, bd.SYNTH_DIR, "nerf", name), single_dir, kwargs.pop("config"),
+                          progress=False, **kwargs)
         flat = [np.concatenate([np.ravel(x) for x in jax.tree.leaves(run_folder.load_run(d).params)])
-                for d in (single_dir, os.path.join(args.out, "c_s0copy"))]
-        with open(os.path.join(os.path.dirname(args.out), "single.json"), "w") as f:
-            json.dump({"psnr_test": metrics["psnr_test"], "params_max_diff": float(np.abs(flat[0] - flat[1]).max()),
+                for d in (single_dir, os.path.join(root, bd.RUNS_DIR, name))]
+        with open(os.path.join(os.path.dirname(root), "single.json"), "w") as f:
+            json.dump({"name": name, "psnr_test": metrics["psnr_test"],
+                       "params_max_diff": float(np.abs(flat[0] - flat[1]).max()),
                        "params_max": float(np.abs(flat[0]).max())}, f)
+    multihost_utils.sync_global_devices("test: second build checked")
+    if args.process_id == 0:  # a crash inside the merge stage, and one before the last room's sample
+        shutil.rmtree(os.path.join(root, bd.MERGED_DIR))
+        os.remove(os.path.join(root, bd.NERF_DIR, "features", names[1] + ".npz"))
+    multihost_utils.sync_global_devices("test: outputs deleted")
+    third = bd.build_dataset(root, **build)
+    after = mtimes()
+    with open(os.path.join(os.path.dirname(root), f"result_{args.process_id}.json"), "w") as f:
+        json.dump({"first": first, "listing_after_first": listing_after_first, "second": second,
+                   "third": third, "before": before, "after": after, "names": names}, f)
 
 
 def main() -> None:
     p = argparse.ArgumentParser()
-    p.add_argument("mode", choices=("devices", "process"))
-    p.add_argument("--data", required=True)
+    p.add_argument("mode", choices=("devices", "build"))
+    p.add_argument("--data", default=None)
     p.add_argument("--out", required=True)
     p.add_argument("--ref", default=None)
     p.add_argument("--process-id", type=int, default=0)
     p.add_argument("--num-processes", type=int, default=1)
     p.add_argument("--port", type=int, default=0)
     args = p.parse_args()
-    {"devices": run_devices, "process": run_process}[args.mode](args)
+    {"devices": run_devices, "build": run_build}[args.mode](args)
 
 
 if __name__ == "__main__":

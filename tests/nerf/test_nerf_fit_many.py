@@ -1,9 +1,12 @@
-"""`nerf fit-many`: many toy scenes fitted in one vmapped step over 2 forced host devices and over
-2 processes on 127.0.0.1; a diverging scene is retried, then skipped, without touching its
-neighbours; an interrupted run resumes from its group checkpoint; a finished one does nothing.
+"""`nerf fit-many` and `data build`: many toy scenes fitted in one vmapped step over 2 forced host
+devices; a diverging scene is retried, then skipped, without touching its neighbours; an
+interrupted run resumes from its group checkpoint; a finished one does nothing. `data build` over
+2 processes on 127.0.0.1: every room fitted exactly once, by its process, the dataset in the
+released layout, a stopped or broken build resumed without redoing finished stages.
 
 The fits run in subprocesses started together (XLA flags must be set before jax starts): one
-with 2 forced host devices (fit_many_worker.py devices), and two joined by jax.distributed.
+with 2 forced host devices (fit_many_worker.py devices), and two joined by jax.distributed
+(fit_many_worker.py build).
 """
 
 from __future__ import annotations
@@ -62,20 +65,17 @@ def _reference_root(root: Path, names) -> Path:
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     base = tmp_path_factory.mktemp("fit_many")
-    data, data_good = base / "data", base / "data_good"
+    data = base / "data"
     for name, seed in (("a_bad", 2), ("b_s0", 0), ("d_s1", 1)):
         make_toy_scene(str(data / name), n_views=6, size=12, seed=seed)
     shutil.copytree(data / "b_s0", data / "c_s0copy")
-    for name in GOOD:
-        shutil.copytree(data / name, data_good / name)
     ref = _reference_root(base / "ref", ["a_bad", *GOOD])
     worker = [sys.executable, str(HERE / "fit_many_worker.py")]
     port = _free_port()
     commands = [(worker + ["devices", "--data", str(data), "--out", str(base / "devices"), "--ref", str(ref)],
                  _env(devices=2))]
-    commands += [(worker + ["process", "--data", str(data_good), "--out", str(base / "processes"),
-                            "--process-id", str(i), "--num-processes", "2", "--port", str(port)],
-                  _env(cache=base / "cache")) for i in range(2)]
+    commands += [(worker + ["build", "--out", str(base / "build" / "root"), "--process-id", str(i),
+                            "--num-processes", "2", "--port", str(port)], _env()) for i in range(2)]
     procs = [subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
              for cmd, env in commands]
     logs = [p.communicate(timeout=600)[0] for p in procs]
@@ -83,7 +83,11 @@ def runs(tmp_path_factory):
         assert p.returncode == 0, log[-3000:]
     with open(base / "devices" / "result.json") as f:
         result = json.load(f)
-    return {"base": base, "devices": result, "logs": logs}
+    build = []
+    for i in range(2):
+        with open(base / "build" / f"result_{i}.json") as f:
+            build.append(json.load(f))
+    return {"base": base, "devices": result, "build": build, "logs": logs}
 
 
 def test_two_devices_fit_every_good_scene_and_skip_the_diverging_one(runs):
@@ -135,28 +139,88 @@ def test_sample_to_reuses_the_reference_grid_boxes_labels_and_split(runs):
     assert 0.0 < float(scene.alpha.max()) <= 1.0
 
 
-def test_two_processes_fit_every_scene_exactly_once(runs):
-    out = runs["base"] / "processes"
-    with open(out / "summary.json") as f:
+def test_data_build_over_two_processes_fits_every_room_exactly_once(runs):
+    root = runs["base"] / "build" / "root"
+    names = runs["build"][0]["names"]
+    with open(root / "runs" / "summary.json") as f:
         summary = json.load(f)
-    assert summary["status_counts"] == {"done": 3} and summary["processes"] == 2
+    assert summary["status_counts"] == {"done": 2} and summary["processes"] == 2
     owners = {}
-    for name in GOOD:
-        with open(out / name / "metrics.json") as f:
+    for name in names:
+        with open(root / "runs" / name / "metrics.json") as f:
             owners[name] = json.load(f)["fit_many"]["process"]
-    assert owners == {"b_s0": 0, "c_s0copy": 1, "d_s1": 0}  # scene i -> process i % 2
-    assert summary["fitted_here"] == ["b_s0", "d_s1"]  # process 0's share, written by it
+    assert owners == {names[0]: 0, names[1]: 1}  # room i -> process i % 2
+    fitted = [r["second"]["fit"]["fitted_here"] for r in runs["build"]]
+    assert fitted == [[names[0]], [names[1]]]  # each room once, by its owner
+    assert [r["process"] for r in (b["second"] for b in runs["build"])] == [0, 1]
+
+
+def test_data_build_writes_the_released_layout_that_the_loaders_read(runs):
+    from nerfrpn_jax.data import layout
+
+    root = runs["base"] / "build" / "root"
+    names = runs["build"][0]["names"]
+    synth_split = layout.load_split(root / "synth" / "synth_split.npz")
+    assert sorted(sum(synth_split.values(), [])) == names
+    assert layout.load_split(root / "nerf" / "synth_split.npz") == synth_split
+    merged_split = layout.load_split(root / "merged" / "merged_split.npz")
+    for split in layout.SPLITS:  # each source keeps its split
+        assert sorted(merged_split[split]) == sorted(p + n for p in ("oracle_", "nerf_") for n in synth_split[split])
+    assert sorted(layout.list_scenes(root / "merged")) == sorted(p + n for p in ("oracle_", "nerf_") for n in names)
+    for name in names:
+        oracle = layout.load_scene(root / "synth", name)
+        sampled = layout.load_scene(root / "merged", "nerf_" + name)
+        assert sampled.frame == oracle.frame and sampled.resolution == oracle.resolution
+        assert max(sampled.resolution) == 16 and sampled.density_mode == "alpha"
+        np.testing.assert_array_equal(sampled.boxes, oracle.boxes)
+        assert sampled.categories == oracle.categories and len(sampled.boxes) > 0
+        assert 0.0 < float(sampled.alpha.max()) <= 1.0
+        np.testing.assert_array_equal(layout.load_scene(root / "merged", "oracle_" + name).alpha, oracle.alpha)
+
+
+def test_data_build_resumes_without_redoing_finished_stages(runs):
+    first, second, third = (runs["build"][0][k] for k in ("first", "second", "third"))
+    assert first["stages"] == {"synth": "done", "fit": "not run", "merge": "not run"}
+    assert runs["build"][0]["listing_after_first"] == ["synth"]  # --stop-after synth
+    assert second["stages"] == {"synth": "skipped", "fit": "done", "merge": "done"}
+    # Third run, after merged/ and the second room's sample were deleted: only those are redone.
+    for r in runs["build"]:
+        assert r["third"]["stages"] == {"synth": "skipped", "fit": "skipped", "merge": "done"}
+        assert r["third"]["fit"]["fitted_here"] == []
+    assert third["merged"]["scenes"] == second["merged"]["scenes"]
+    names = runs["build"][0]["names"]
+    before, after = runs["build"][0]["before"], runs["build"][0]["after"]
+    changed = sorted(p for p in before if before[p] != after[p])
+    assert changed == ["merged/merged_split.npz", f"nerf/features/{names[1]}.npz"], changed
+    assert f"runs/{names[0]}/metrics.json" in before and len(before) == 2 + 2 * len(names)
 
 
 def test_fit_many_equals_single_nerf_fit_with_the_same_settings(runs):
-    """Process 1's fit-many of c_s0copy against `fit.fit` of it: same init, keys and batches;
+    """Process 1's fit-many of its room against `fit.fit` of it: same init, keys and batches;
     only float rounding differs (the frame traced, not a constant)."""
-    with open(runs["base"] / "single.json") as f:
+    with open(runs["base"] / "build" / "single.json") as f:
         single = json.load(f)
-    with open(runs["base"] / "processes" / "c_s0copy" / "metrics.json") as f:
+    with open(runs["base"] / "build" / "root" / "runs" / single["name"] / "metrics.json") as f:
         many = json.load(f)
     assert many["psnr_test"] == pytest.approx(single["psnr_test"], abs=0.02)
     assert single["params_max"] > 0.01 and single["params_max_diff"] < 1e-3 * single["params_max"], single
+
+
+def test_data_build_refuses_a_root_made_with_other_options(runs):
+    from nerfrpn_jax.errors import InputError
+    from nerfrpn_jax.nerf.build_dataset import build_dataset
+
+    with pytest.raises(InputError, match="num_scenes"):
+        build_dataset(str(runs["base"] / "build" / "root"), num_scenes=3, max_res=16, image_size=16,
+                      views_general=6, views_per_object=0, progress=False)
+
+
+def test_cli_data_build_takes_the_multi_process_flags(tmp_path, capsys):
+    from nerfrpn_jax.cli import main
+
+    code = main(["data", "build", "--out", str(tmp_path / "root"), "--num-scenes", "1", "--num-processes", "2"])
+    assert code == 2 and "--coordinator-address" in capsys.readouterr().err
+    assert not (tmp_path / "root").exists()
 
 
 def test_cli_rejects_bbox_from_without_sample_to(tmp_path, capsys):
