@@ -120,8 +120,13 @@ def run_build(args) -> None:
                  progress=False)
     first = bd.build_dataset(root, stop_after="synth", **build)
     listing_after_first = sorted(os.listdir(root))
-    second = bd.build_dataset(root, **build)
     names = fit_many.list_scene_dirs(os.path.join(root, bd.SYNTH_DIR, "nerf"))
+    single_dir = os.path.join(os.path.dirname(root), "single")
+    if args.process_id == 1:  # `nerf fit` of this process's room, same settings; meanwhile process 0
+        kwargs = tiny()       # compiles fit-many's functions into the shared compilation cache
+        metrics = fit.fit(os.path.join(root, bd.SYNTH_DIR, "nerf", names[1]), single_dir, kwargs.pop("config"),
+                          progress=False, **kwargs)
+    second = bd.build_dataset(root, **build)
 
     def mtimes():
         paths = [os.path.join(bd.SYNTH_DIR, "synth_meta.json"), os.path.join(bd.MERGED_DIR, "merged_split.npz")]
@@ -130,16 +135,11 @@ def run_build(args) -> None:
         return {p: os.stat(os.path.join(root, p)).st_mtime_ns for p in paths}
 
     before = mtimes()
-    if args.process_id == 1:  # the single-scene `nerf fit` of this process's room, same settings
-        kwargs = tiny()
-        single_dir = os.path.join(os.path.dirname(root), "single")
-        name = names[1]
-        metrics = fit.fit(os.path.join(root, bd.SYNTH_DIR, "nerf", name), single_dir, kwargs.pop("config"),
-                          progress=False, **kwargs)
+    if args.process_id == 1:
         flat = [np.concatenate([np.ravel(x) for x in jax.tree.leaves(run_folder.load_run(d).params)])
-                for d in (single_dir, os.path.join(root, bd.RUNS_DIR, name))]
+                for d in (single_dir, os.path.join(root, bd.RUNS_DIR, names[1]))]
         with open(os.path.join(os.path.dirname(root), "single.json"), "w") as f:
-            json.dump({"name": name, "psnr_test": metrics["psnr_test"],
+            json.dump({"name": names[1], "psnr_test": metrics["psnr_test"],
                        "params_max_diff": float(np.abs(flat[0] - flat[1]).max()),
                        "params_max": float(np.abs(flat[0]).max())}, f)
     multihost_utils.sync_global_devices("test: second build checked")

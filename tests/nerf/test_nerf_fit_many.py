@@ -75,7 +75,8 @@ def runs(tmp_path_factory):
     commands = [(worker + ["devices", "--data", str(data), "--out", str(base / "devices"), "--ref", str(ref)],
                  _env(devices=2))]
     commands += [(worker + ["build", "--out", str(base / "build" / "root"), "--process-id", str(i),
-                            "--num-processes", "2", "--port", str(port)], _env()) for i in range(2)]
+                            "--num-processes", "2", "--port", str(port)], _env(cache=base / "cache"))
+                 for i in range(2)]
     procs = [subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
              for cmd, env in commands]
     logs = [p.communicate(timeout=600)[0] for p in procs]
