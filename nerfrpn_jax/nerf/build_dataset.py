@@ -55,13 +55,14 @@ def _barrier(name: str) -> None:
 def _check_synth(meta_path: str, synth_config) -> None:
     """InputError when the existing synth stage was made with another config."""
     with open(meta_path) as f:
-        found = json.load(f).get("config")
+        found = json.load(f).get("config") or {}
     wanted = json.loads(json.dumps(dataclasses.asdict(synth_config)))
     if found != wanted:
-        diff = sorted(k for k in set(wanted) | set(found or {}) if (found or {}).get(k) != wanted.get(k))
-        raise InputError(f"{meta_path}: this root's rooms were made with other options ({', '.join(diff)}: "
-                         f"found {[(found or {}).get(k) for k in diff]}, asked {[wanted.get(k) for k in diff]}); "
-                         "use another --out or the same options")
+        diff = sorted(k for k in set(wanted) | set(found) if found.get(k) != wanted.get(k))
+        raise InputError(
+            f"{meta_path}: this root's rooms were made with other options ({', '.join(diff)}: found "
+            f"{[found.get(k) for k in diff]}, asked {[wanted.get(k) for k in diff]}); use another --out "
+            "or the same options")
 
 
 def build_dataset(
@@ -159,5 +160,6 @@ def build_dataset(
         stages["merge"] = "done"
     _barrier("merge")
     split = layout.load_split(split_file)
-    result["merged"] = {"out": merged, "split_file": split_file, "scenes": {s: len(v) for s, v in split.items()}}
+    result["merged"] = {"out": merged, "split_file": split_file,
+                        "scenes": {s: len(v) for s, v in split.items()}}
     return result

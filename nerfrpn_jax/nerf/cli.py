@@ -164,7 +164,8 @@ def register(subparsers) -> None:
 
 
 def _register_build(sub) -> None:
-    from nerfrpn_jax.nerf.build_dataset import STOP_AFTER  # light: jax is imported when it runs
+    # A light import: build_dataset imports jax only when it runs.
+    from nerfrpn_jax.nerf.build_dataset import STOP_AFTER
 
     build = sub.add_parser(
         "build", help="make a NeRF-sampled dataset from nothing: synth, fit-many, sample, merge",

@@ -102,8 +102,8 @@ def run_build(args) -> None:
 
     parser = argparse.ArgumentParser()
     distributed.add_flags(parser)
-    flags = parser.parse_args(["--coordinator-address", f"127.0.0.1:{args.port}",
-                               "--num-processes", str(args.num_processes), "--process-id", str(args.process_id)])
+    flags = parser.parse_args(["--coordinator-address", f"127.0.0.1:{args.port}", "--num-processes",
+                               str(args.num_processes), "--process-id", str(args.process_id)])
     distributed.initialize(distributed.settings_from_args(flags), timeout_s=120)
     import jax
     import numpy as np
@@ -115,21 +115,22 @@ def run_build(args) -> None:
     assert jax.process_count() == args.num_processes
     kwargs = tiny()
     root = args.out
-    build = dict(num_scenes=2, seed=0, max_res=16, scenes_per_step=1, image_size=16, views_general=6,
-                 views_per_object=0, train_overrides=dataclasses.asdict(kwargs.pop("config")), fit_kwargs=kwargs,
-                 progress=False)
+    build = {"num_scenes": 2, "seed": 0, "max_res": 16, "scenes_per_step": 1, "image_size": 16,
+             "views_general": 6, "views_per_object": 0, "progress": False,
+             "train_overrides": dataclasses.asdict(kwargs.pop("config")), "fit_kwargs": kwargs}
     first = bd.build_dataset(root, stop_after="synth", **build)
     listing_after_first = sorted(os.listdir(root))
     names = fit_many.list_scene_dirs(os.path.join(root, bd.SYNTH_DIR, "nerf"))
     single_dir = os.path.join(os.path.dirname(root), "single")
     if args.process_id == 1:  # `nerf fit` of this process's room, same settings; meanwhile process 0
         kwargs = tiny()       # compiles fit-many's functions into the shared compilation cache
-        metrics = fit.fit(os.path.join(root, bd.SYNTH_DIR, "nerf", names[1]), single_dir, kwargs.pop("config"),
-                          progress=False, **kwargs)
+        metrics = fit.fit(os.path.join(root, bd.SYNTH_DIR, "nerf", names[1]), single_dir,
+                          kwargs.pop("config"), progress=False, **kwargs)
     second = bd.build_dataset(root, **build)
 
     def mtimes():
-        paths = [os.path.join(bd.SYNTH_DIR, "synth_meta.json"), os.path.join(bd.MERGED_DIR, "merged_split.npz")]
+        paths = [os.path.join(bd.SYNTH_DIR, "synth_meta.json"),
+                 os.path.join(bd.MERGED_DIR, "merged_split.npz")]
         paths += [os.path.join(bd.RUNS_DIR, n, run_folder.METRICS_FILE) for n in names]
         paths += [os.path.join(bd.NERF_DIR, "features", n + ".npz") for n in names]
         return {p: os.stat(os.path.join(root, p)).st_mtime_ns for p in paths}
@@ -149,9 +150,12 @@ def run_build(args) -> None:
     multihost_utils.sync_global_devices("test: outputs deleted")
     third = bd.build_dataset(root, **build)
     after = mtimes()
+    from orbax.checkpoint._src.multihost import multihost
+
     with open(os.path.join(os.path.dirname(root), f"result_{args.process_id}.json"), "w") as f:
         json.dump({"first": first, "listing_after_first": listing_after_first, "second": second,
-                   "third": third, "before": before, "after": after, "names": names}, f)
+                   "third": third, "before": before, "after": after, "names": names,
+                   "orbax_process_index": multihost.process_index()}, f)  # the save patch undone
 
 
 def main() -> None:

@@ -153,7 +153,10 @@ def test_data_build_over_two_processes_fits_every_room_exactly_once(runs):
     assert owners == {names[0]: 0, names[1]: 1}  # room i -> process i % 2
     fitted = [r["second"]["fit"]["fitted_here"] for r in runs["build"]]
     assert fitted == [[names[0]], [names[1]]]  # each room once, by its owner
-    assert [r["process"] for r in (b["second"] for b in runs["build"])] == [0, 1]
+    assert [b["second"]["process"] for b in runs["build"]] == [0, 1]
+    # Process 1 saved run folders with orbax's index patched to 0 (`run_folder._as_process_zero`):
+    # they restore (its samples, the nerf fit comparison), and the real index is back.
+    assert [b["orbax_process_index"] for b in runs["build"]] == [0, 1]
 
 
 def test_data_build_writes_the_released_layout_that_the_loaders_read(runs):
@@ -162,12 +165,16 @@ def test_data_build_writes_the_released_layout_that_the_loaders_read(runs):
     root = runs["base"] / "build" / "root"
     names = runs["build"][0]["names"]
     synth_split = layout.load_split(root / "synth" / "synth_split.npz")
-    assert sorted(sum(synth_split.values(), [])) == names
+    assert sorted(n for split in synth_split.values() for n in split) == names
+
+    def both(rooms):
+        return sorted(p + n for p in ("oracle_", "nerf_") for n in rooms)
+
     assert layout.load_split(root / "nerf" / "synth_split.npz") == synth_split
     merged_split = layout.load_split(root / "merged" / "merged_split.npz")
     for split in layout.SPLITS:  # each source keeps its split
-        assert sorted(merged_split[split]) == sorted(p + n for p in ("oracle_", "nerf_") for n in synth_split[split])
-    assert sorted(layout.list_scenes(root / "merged")) == sorted(p + n for p in ("oracle_", "nerf_") for n in names)
+        assert sorted(merged_split[split]) == both(synth_split[split])
+    assert sorted(layout.list_scenes(root / "merged")) == both(names)
     for name in names:
         oracle = layout.load_scene(root / "synth", name)
         sampled = layout.load_scene(root / "merged", "nerf_" + name)
@@ -176,7 +183,8 @@ def test_data_build_writes_the_released_layout_that_the_loaders_read(runs):
         np.testing.assert_array_equal(sampled.boxes, oracle.boxes)
         assert sampled.categories == oracle.categories and len(sampled.boxes) > 0
         assert 0.0 < float(sampled.alpha.max()) <= 1.0
-        np.testing.assert_array_equal(layout.load_scene(root / "merged", "oracle_" + name).alpha, oracle.alpha)
+        copied = layout.load_scene(root / "merged", "oracle_" + name)
+        np.testing.assert_array_equal(copied.alpha, oracle.alpha)
 
 
 def test_data_build_resumes_without_redoing_finished_stages(runs):
@@ -219,7 +227,8 @@ def test_data_build_refuses_a_root_made_with_other_options(runs):
 def test_cli_data_build_takes_the_multi_process_flags(tmp_path, capsys):
     from nerfrpn_jax.cli import main
 
-    code = main(["data", "build", "--out", str(tmp_path / "root"), "--num-scenes", "1", "--num-processes", "2"])
+    code = main(["data", "build", "--out", str(tmp_path / "root"), "--num-scenes", "1",
+                 "--num-processes", "2"])
     assert code == 2 and "--coordinator-address" in capsys.readouterr().err
     assert not (tmp_path / "root").exists()
 
