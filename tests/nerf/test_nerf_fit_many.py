@@ -215,13 +215,19 @@ def test_fit_many_equals_single_nerf_fit_with_the_same_settings(runs):
     assert single["params_max"] > 0.01 and single["params_max_diff"] < 1e-3 * single["params_max"], single
 
 
-def test_data_build_refuses_a_root_made_with_other_options(runs):
-    from nerfrpn_jax.errors import InputError
-    from nerfrpn_jax.nerf.build_dataset import build_dataset
+def test_cli_data_build_stops_after_synth_and_refuses_a_root_made_with_other_options(tmp_path, capsys):
+    from nerfrpn_jax.cli import main
 
-    with pytest.raises(InputError, match="num_scenes"):
-        build_dataset(str(runs["base"] / "build" / "root"), num_scenes=3, max_res=16, image_size=16,
-                      views_general=6, views_per_object=0, progress=False)
+    root = tmp_path / "root"
+    args = ["data", "build", "--out", str(root), "--num-scenes", "1", "--max-res", "8", "--image-size", "8",
+            "--views-general", "2", "--views-per-object", "0", "--stop-after", "synth", "--quiet"]
+    assert main(args) == 0
+    assert "stopped after synth" in capsys.readouterr().out
+    assert sorted(os.listdir(root)) == ["synth"] and (root / "synth" / "nerf" / "synth_00000").is_dir()
+    args[args.index("--num-scenes") + 1] = "2"
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "num_scenes" in err and "synth_meta.json" in err, err
 
 
 def test_cli_data_build_takes_the_multi_process_flags(tmp_path, capsys):
