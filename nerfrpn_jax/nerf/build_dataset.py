@@ -95,9 +95,14 @@ def build_dataset(
 
     Returns:
       {"stages": {stage: "done" | "skipped" | "not run" (after stop_after)}, "process": this
-      process's index, "fit": fit-many's summary (this process's fitted_here; the full summary
-      on every process), "merged": merge summary (or the split counts when skipped), "root",
-      "synth_config"}. A stage another process ran counts as done here.
+      process's index, "fit": RUNS/summary.json with this process's fitted_here and
+      diverged_here, "merged": {"out", "split_file", "scenes": count per split}, "root",
+      "synth_config"}; no "fit" / "merged" for stages not run. A stage another process ran
+      counts as done here.
+
+    Raises:
+      InputError: ``root`` holds rooms made with other options, or a bad ``stop_after``.
+      RuntimeError: a room diverged on every attempt (RUNS/summary.json names it).
     """
     import jax
 
