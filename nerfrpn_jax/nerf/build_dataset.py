@@ -35,7 +35,7 @@ import os
 from typing import Optional
 
 from nerfrpn_jax import files
-from nerfrpn_jax.errors import InputError
+from nerfrpn_jax.errors import DivergedError, InputError
 
 SYNTH_DIR, RUNS_DIR, NERF_DIR, MERGED_DIR = "synth", "runs", "nerf", "merged"
 ORACLE_PREFIX, NERF_PREFIX = "oracle_", "nerf_"
@@ -150,7 +150,12 @@ def build_dataset(
     stages["fit"] = "done" if fitted["fitted_here"] else "skipped"
     counts = summary.get("status_counts", {})
     if counts.get("done", 0) != summary["n_scenes"]:
-        raise RuntimeError(f"{runs}: not every scene was fitted ({counts}); see {fit_many.SUMMARY_FILE}")
+        failed = [s["name"] for s in summary["scenes"] if s["status"] != "done"]
+        shown = ", ".join(failed[:5]) + (f" and {len(failed) - 5} more" if len(failed) > 5 else "")
+        raise DivergedError(
+            f"{runs}: {len(failed)} of {summary['n_scenes']} rooms were not fitted ({shown}; {counts}); "
+            f"see {os.path.join(runs, fit_many.SUMMARY_FILE)}, delete {os.path.join(runs, '.failed')} "
+            f"to retry them")
     if stop_after == "fit":
         return {**result, "stages": {**stages, "merge": "not run"}}
 

@@ -230,6 +230,30 @@ def test_cli_data_build_stops_after_synth_and_refuses_a_root_made_with_other_opt
     assert len(err.splitlines()) == 1 and "num_scenes" in err and "synth_meta.json" in err, err
 
 
+def test_cli_data_build_names_the_rooms_that_never_fitted(tmp_path, capsys, monkeypatch):
+    """A room that diverged on every attempt ends the build with exit status 3 and one line."""
+    from nerfrpn_jax import files
+    from nerfrpn_jax.cli import main
+    from nerfrpn_jax.nerf import fit_many
+
+    args = ["data", "build", "--out", str(tmp_path / "root"), "--num-scenes", "1", "--max-res", "8",
+            "--image-size", "8", "--views-general", "2", "--views-per-object", "0", "--quiet"]
+    assert main(args + ["--stop-after", "synth"]) == 0
+
+    def every_attempt_diverges(data_dir, runs, config, **kwargs):
+        files.write_json(os.path.join(runs, fit_many.SUMMARY_FILE), {
+            "n_scenes": 1, "status_counts": {"diverged": 1},
+            "scenes": [{"name": "synth_00000", "status": "diverged", "attempts": 2}]})
+        return {"fitted_here": 0, "diverged_here": 1}
+
+    monkeypatch.setattr(fit_many, "fit_many", every_attempt_diverges)
+    capsys.readouterr()
+    assert main(args) == 3
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "synth_00000" in err and ".failed" in err, err
+    assert "Traceback" not in err
+
+
 def test_cli_data_build_takes_the_multi_process_flags(tmp_path, capsys):
     from nerfrpn_jax.cli import main
 
