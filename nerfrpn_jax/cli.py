@@ -163,7 +163,11 @@ def _exit_interrupted(command: str) -> None:
 @contextlib.contextmanager
 def _interruptible(command: list[str]):
     """SIGINT raises KeyboardInterrupt as usual and also arms a timer that ends the process
-    (exit 130, one line) if the interrupt has not ended it within `INTERRUPT_GRACE_S`."""
+    (exit 130, one line) if the interrupt has not ended it within `INTERRUPT_GRACE_S`.
+
+    A KeyboardInterrupt raised where Python can only report it as "Exception ignored" (a gc
+    callback, such as the one XLA runs while compiling, or a ``__del__``) is not printed: the
+    interrupt is delivered again a moment later, to the main thread's usual path."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -174,11 +178,21 @@ def _interruptible(command: list[str]):
         timer.start()
         raise KeyboardInterrupt
 
+    def on_unraisable(unraisable):
+        if not isinstance(unraisable.exc_value, KeyboardInterrupt):
+            previous_hook(unraisable)
+            return
+        again = threading.Timer(0.01, os.kill, args=(os.getpid(), signal.SIGINT))
+        again.daemon = True
+        again.start()
+
     previous = signal.signal(signal.SIGINT, on_sigint)
+    previous_hook, sys.unraisablehook = sys.unraisablehook, on_unraisable
     try:
         yield
     finally:
         signal.signal(signal.SIGINT, previous)
+        sys.unraisablehook = previous_hook
 
 
 def main(argv: list[str] | None = None) -> int:

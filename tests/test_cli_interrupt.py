@@ -73,3 +73,34 @@ def test_interrupt_during_compilation_exits_cleanly(tmp_path):
     assert code == 130, err
     assert "Traceback" not in err and err.strip().splitlines()[-1] == "nerfrpn detect: interrupted"
     assert not out.exists() and _siblings(out) == []
+
+
+SWALLOWED = """
+import gc, time
+from nerfrpn_jax import cli
+
+def callback(phase, info):  # what XLA's gc callback does when SIGINT lands inside it
+    gc.callbacks.remove(callback)
+    raise KeyboardInterrupt
+
+try:
+    with cli._interruptible(["nerfrpn test"]):
+        gc.callbacks.append(callback)
+        gc.collect()
+        time.sleep(3)
+    print("not interrupted")
+except KeyboardInterrupt:
+    cli._exit_interrupted("nerfrpn test")
+"""
+
+
+def test_interrupt_swallowed_by_a_gc_callback_is_delivered_again():
+    """Deterministic form of the compile case: a KeyboardInterrupt inside a gc callback is
+    "Exception ignored" by Python; the CLI delivers it again and exits 130 with one line."""
+    env = {**os.environ, "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    proc = subprocess.run([sys.executable, "-c", SWALLOWED], env=env, capture_output=True, text=True,
+                          timeout=60)
+    assert proc.returncode == 130, (proc.returncode, proc.stdout, proc.stderr)
+    assert "not interrupted" not in proc.stdout
+    assert "Traceback" not in proc.stderr and "Exception ignored" not in proc.stderr, proc.stderr
+    assert proc.stderr.strip().splitlines() == ["nerfrpn test: interrupted"], proc.stderr

@@ -144,8 +144,11 @@ def _reevaluate_cells(params, field_config, occ_config, previous: occupancy.Occu
         return field_lib.geometry(jax.lax.stop_gradient(p), field_config, points)[0]
 
     sigmas = [densities(key, params) for key in jax.random.split(jax.random.PRNGKey(seed), OCCUPANCY_UPDATES)]
-    density = jnp.asarray(previous.density).reshape(-1).at[flat].set(jnp.max(jnp.stack(sigmas), axis=0)).reshape(g, g, g)
-    recent = jnp.asarray(previous.recent).reshape(-1).at[flat].set(sigmas[-1]).reshape(g, g, g)
+    def scatter(grid, values):
+        return jnp.asarray(grid).reshape(-1).at[flat].set(values).reshape(g, g, g)
+
+    density = scatter(previous.density, jnp.max(jnp.stack(sigmas), axis=0))
+    recent = scatter(previous.recent, sigmas[-1])
     threshold = jnp.minimum(occ_config.threshold, density.mean())
     return previous._replace(density=density, recent=recent, occupied=density > threshold)
 
