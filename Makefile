@@ -21,8 +21,10 @@ venv: $(STAMP)
 demo: $(STAMP)
 	$(PY) -m nerfrpn_jax.demo --out demo_out
 
+# --dist loadfile: a test file stays on one worker, so its module fixtures (toy trainings, fitted
+# fields, the CLI error batch, a browser) are built once, not once per worker.
 test: $(STAMP)
-	$(PY) -m pytest -q -n $(PYTEST_WORKERS) --dist loadgroup tests
+	$(PY) -m pytest -q -n $(PYTEST_WORKERS) --dist loadfile tests
 
 bench: $(STAMP)
 	for b in experiments/bench_*.py; do $(PY) $$b || exit 1; done

@@ -214,6 +214,7 @@ def main(argv=None) -> int:
     parser.add_argument("--checkpoint", default=None, help="training workdir or step folder (default: shipped)")
     parser.add_argument("--split", default=None, help="one split of each ROOT's split file (default: all scenes)")
     parser.add_argument("--sheet-scenes", type=int, default=4)
+    parser.add_argument("--no-baseline", action="store_true", help="the model only (e.g. a second checkpoint)")
     parser.add_argument("--out", required=True)
     args = parser.parse_args(argv)
 
@@ -229,7 +230,9 @@ def main(argv=None) -> int:
             parser.error(f"--grids {spec!r}: expected KIND=ROOT")
         kinds[kind] = Path(root)
     out = files.check_output_dir(args.out, "--out")
-    methods = {"model": ModelMethod(load_model(args.checkpoint)), "threshold": ThresholdMethod()}
+    methods = {"model": ModelMethod(load_model(args.checkpoint))}
+    if not args.no_baseline:
+        methods["threshold"] = ThresholdMethod()
     with files.staged_dir(out) as stage:
         results = {"checkpoint": args.checkpoint or "shipped", "split": args.split or "all scenes",
                    "grids": {k: str(v) for k, v in kinds.items()}, "kinds": {},

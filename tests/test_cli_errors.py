@@ -6,7 +6,7 @@ at fault (every fragment of ``expect``). Placeholders in ARGS and ``expect`` are
 (``{npz_truncated}``, ``{root}``, ...). The cases share one subprocess (tests/cli_batch.py: the
 CLI's `main`, output captured, one interpreter start); a few also run as
 ``python -m nerfrpn_jax.cli ARGS`` processes of their own, for the real exit status and stderr.
-The cases are one xdist group (``--dist loadgroup`` in the Makefile), so the batch runs once.
+The Makefile's ``--dist loadfile`` keeps a test file on one worker, so the batch runs once.
 """
 
 from __future__ import annotations
@@ -344,7 +344,6 @@ def _check(case: Case, bad: dict, status: int, stdout: str, stderr: str) -> None
         assert _fill(fragment, bad) in message, (fragment, message)
 
 
-@pytest.mark.xdist_group("cli_errors")
 @pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
 def test_bad_input_gets_one_clear_line(case, bad, batch):
     result = batch[case.id]

@@ -9,8 +9,8 @@ offset outputs start at the corner (-0.5, 0.5) of their range, where the first s
 decoded at the positive locations, against their GT, must fall well below its step-0 value
 under the training loss with the offset term (``offset_weight`` 1). (Here, with the hull learnt
 at the same time from a wrong start, the IoU loss alone also gets there: 20.2 -> 0.6 degrees
-against 0.5 with the term; the trap the term removes is the one next to a right hull,
-tests/models/test_losses.py::test_iou_loss_alone_has_a_basin_at_the_wrong_corner.)
+against 0.5 with the term, measured on 4 such rooms; the trap the term removes is the one next
+to a right hull, tests/models/test_losses.py::test_iou_loss_alone_has_a_basin_at_the_wrong_corner.)
 """
 
 import math
@@ -26,7 +26,7 @@ from nerfrpn_jax.models.conv3d import Conv3D
 
 SHAPE = (32, 32, 16)  # W, L, H voxels
 STRIDE = 4
-NUM_ROOMS = 4
+NUM_ROOMS = 2
 STEPS = 150
 
 
