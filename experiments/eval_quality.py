@@ -18,12 +18,15 @@ Per kind and method (boxes in voxels of each scene's grid, yaw modulo 90 degrees
   with IoU >= 0.25 to some GT box, averaged over scenes;
 * yaw, for the GT boxes more than 10 degrees from every axis ("rotated") and the others: the
   best-IoU proposal among the top 100, its median yaw error and the fraction with IoU >= 0.5
-  (recall@0.5 of the rotated boxes);
+  (recall@0.5 of the rotated boxes); also for the rotated boxes with an elongated footprint
+  (long side >= 1.2 x short side, "rotated_elongated"): a round object (plant, lamp, pouf) has a
+  square box whose labelled yaw nothing in the grid shows;
 * ``recall_50_per_category``: the protocol's greedy matching at the top 2500, per GT category
   (scenes with label files).
 
 Writes OUT/quality.json, OUT/quality.md (one table per metric group) and OUT/sheet.png (top-down
 pictures of the first ``--sheet-scenes`` scenes of every kind, model proposals, top 20, over GT).
+``--rescore OUT`` recomputes quality.json and quality.md of an earlier OUT from its saved proposals.
 """
 
 from __future__ import annotations
@@ -42,6 +45,7 @@ from nerfrpn_jax.evaluation import blocked_rotated_iou_3d, evaluate_proposals
 from nerfrpn_jax.evaluation.recall import greedy_match_ious
 
 ROTATED_DEG = 10.0  # a GT box is rotated when its yaw is farther than this from every axis
+ELONGATED = 1.2  # footprint long side / short side from which a box's yaw shows in its shape
 YAW_TOP_K = 100  # the best-IoU proposal for a GT's yaw error is taken among these
 PRECISION_TOP_K = 20
 PRECISION_IOU = 0.25
@@ -87,27 +91,31 @@ def precision_top(scenes: list[dict], k: int = PRECISION_TOP_K, iou: float = PRE
 
 
 def yaw_rows(scenes: list[dict], k: int = YAW_TOP_K) -> np.ndarray:
-    """(G, 3) per GT box: yaw error of its best-IoU proposal among the top ``k`` (deg, modulo
-    90; NaN without proposals), that IoU, and the GT's distance from the axes (deg)."""
+    """(G, 4) per GT box: yaw error of its best-IoU proposal among the top ``k`` (deg, modulo
+    90; NaN without proposals), that IoU, the GT's distance from the axes (deg) and its
+    footprint's aspect ratio (long / short side)."""
     rows = []
     for s in scenes:
         gt, top = s["gt"], s["boxes"][:k]
         if not len(gt):
             continue
         axis = axis_distance_deg(gt[:, 6])
+        aspect = np.maximum(gt[:, 3], gt[:, 4]) / np.maximum(np.minimum(gt[:, 3], gt[:, 4]), 1e-9)
         if not len(top):
-            rows.append(np.column_stack([np.full(len(gt), np.nan), np.zeros(len(gt)), axis]))
+            rows.append(np.column_stack([np.full(len(gt), np.nan), np.zeros(len(gt)), axis, aspect]))
             continue
         iou = blocked_rotated_iou_3d(top, gt)  # (P, G)
         best = iou.argmax(axis=0)
         error = axis_distance_deg(top[best, 6] - gt[:, 6])
-        rows.append(np.column_stack([error, iou[best, np.arange(len(gt))], axis]))
-    return np.concatenate(rows) if rows else np.zeros((0, 3))
+        rows.append(np.column_stack([error, iou[best, np.arange(len(gt))], axis, aspect]))
+    return np.concatenate(rows) if rows else np.zeros((0, 4))
 
 
 def yaw_summary(rows: np.ndarray) -> dict:
     out = {}
-    for name, mask in (("axis_aligned", rows[:, 2] <= ROTATED_DEG), ("rotated", rows[:, 2] > ROTATED_DEG)):
+    rotated = rows[:, 2] > ROTATED_DEG
+    for name, mask in (("axis_aligned", ~rotated), ("rotated", rotated),
+                       ("rotated_elongated", rotated & (rows[:, 3] >= ELONGATED))):
         sel = rows[mask]
         out[name] = {
             "boxes": int(mask.sum()),
@@ -157,15 +165,17 @@ def _deg(v) -> str:
 def markdown(results: dict) -> str:
     kinds = list(results["kinds"])
     lines = [("| grid kind | method | scenes | GT | R@0.25 | R@0.5 | AP@0.25 | AP@0.5 | P@top20 | "
-              "rotated GT | rotated yaw err (deg) | rotated R@0.5 | axis-aligned yaw err (deg) |"),
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+              "rotated GT | rotated yaw err (deg) | rotated R@0.5 | elongated rotated GT | their yaw err (deg) | "
+              "axis-aligned yaw err (deg) |"),
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for kind in kinds:
         for method, r in results["kinds"][kind].items():
-            rot, ax = r["yaw"]["rotated"], r["yaw"]["axis_aligned"]
+            rot, ax, el = r["yaw"]["rotated"], r["yaw"]["axis_aligned"], r["yaw"]["rotated_elongated"]
             lines.append(f"| {kind} | {method} | {r['num_scenes']} | {r['num_gt']} | {_pct(r['recall_25'])} | "
                          f"{_pct(r['recall_50'])} | {_pct(r['ap_25'])} | {_pct(r['ap_50'])} | "
                          f"{_pct(r['precision_top20'])} | {rot['boxes']} | {_deg(rot['median_yaw_error_deg'])} | "
-                         f"{_pct(rot['recall_50'])} | {_deg(ax['median_yaw_error_deg'])} |")
+                         f"{_pct(rot['recall_50'])} | {el['boxes']} | {_deg(el['median_yaw_error_deg'])} | "
+                         f"{_deg(ax['median_yaw_error_deg'])} |")
     categories = sorted({c for kind in kinds for c in results["kinds"][kind]["model"]["recall_50_per_category"]})
     if categories:
         lines += ["", "Model recall@0.5 per category (%), GT count in brackets:", "",
@@ -204,19 +214,37 @@ def contact_sheet(out_png: Path, panels: list[tuple[str, Path, str]], per_row: i
         files.save_png(out_png, np.asarray(sheet))
 
 
+def rescore(out: Path) -> int:
+    """Recomputes OUT/quality.json and quality.md from OUT/proposals (same runs, new metrics)."""
+    results = files.read_json(out / "quality.json", "eval_quality result")
+    for kind, methods in results["kinds"].items():
+        for label in methods:
+            methods[label] = scores_from_saved(out / "proposals" / kind / label)
+    results["definitions"] = __doc__.split("\n\n", 3)[3].strip()
+    files.write_json(out / "quality.json", results)
+    files.write_text(out / "quality.md", markdown(results))
+    print(markdown(results))
+    return 0
+
+
 def _all_scenes_split(root: Path, out: Path) -> Path:
     return layout.save_split(out, [], [], layout.list_scenes(root))
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--grids", action="append", required=True, metavar="KIND=ROOT")
+    parser.add_argument("--grids", action="append", default=[], metavar="KIND=ROOT")
+    parser.add_argument("--rescore", default=None, metavar="OUT", help="recompute an earlier OUT's numbers")
     parser.add_argument("--checkpoint", default=None, help="training workdir or step folder (default: shipped)")
     parser.add_argument("--split", default=None, help="one split of each ROOT's split file (default: all scenes)")
     parser.add_argument("--sheet-scenes", type=int, default=4)
     parser.add_argument("--no-baseline", action="store_true", help="the model only (e.g. a second checkpoint)")
-    parser.add_argument("--out", required=True)
+    parser.add_argument("--out", default=None)
     args = parser.parse_args(argv)
+    if args.rescore:
+        return rescore(Path(args.rescore))
+    if not args.grids or not args.out:
+        parser.error("--grids and --out are required (or --rescore OUT)")
 
     from nerfrpn_jax.detect.baseline import ThresholdMethod
     from nerfrpn_jax.detect.inference import ModelMethod

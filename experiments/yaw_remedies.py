@@ -7,7 +7,8 @@ Each ``--run LABEL::QUALITY_JSON[::COMMAND]`` names an `eval_quality.py` output 
 split for all); the optional third field records the training command; ``--kind`` picks the grid
 kind. Columns (the model's rows): the median yaw error (deg, modulo 90) and recall@0.5 (best IoU
 among the top 100) of the boxes more than 10 deg off the axes, the median yaw error of the
-others, and R@0.5 / AP@0.25 / AP@0.5 / precision in the top 20 over all proposals.
+others, the rotated boxes' with an elongated footprint, and R@0.5 / AP@0.25 / AP@0.5 / precision
+in the top 20 over all proposals.
 """
 
 from __future__ import annotations
@@ -20,13 +21,15 @@ from nerfrpn_jax import files
 
 def row(label: str, result: dict, kind: str, command: str | None) -> dict:
     model = result["kinds"][kind]["model"]
-    rot, axis = model["yaw"]["rotated"], model["yaw"]["axis_aligned"]
+    rot, axis, elongated = (model["yaw"][k] for k in ("rotated", "axis_aligned", "rotated_elongated"))
     return {
         "remedy": label,
         "checkpoint": result["checkpoint"],
         "rotated_boxes": rot["boxes"],
         "rotated_median_yaw_error_deg": rot["median_yaw_error_deg"],
         "rotated_recall_50": rot["recall_50"],
+        "rotated_elongated_boxes": elongated["boxes"],
+        "rotated_elongated_median_yaw_error_deg": elongated["median_yaw_error_deg"],
         "axis_aligned_median_yaw_error_deg": axis["median_yaw_error_deg"],
         "recall_50": model["recall_50"],
         "ap_25": model["ap_25"],
