@@ -42,11 +42,15 @@ class Support(NamedTuple):
 
 
 class Furniture(NamedTuple):
-    """A labelled object in its own frame: category name, parts, clutter supports."""
+    """A labelled object in its own frame: category name, parts, clutter supports, and whether
+    its footprint is round (a disc, or within 20 % of one: a plant, a floor lamp, a pouf, a round
+    table), so that no yaw of its square label box shows in its shape (`scene.object_box_world`
+    labels such objects in the world axes)."""
 
     category: str
     parts: list[Part]
     supports: list[Support]
+    round_footprint: bool = False
 
 
 # ----------------------------------------------------------------------------- materials
@@ -161,13 +165,14 @@ def _doors(w, d, z0, z1, n, material: Material, handle: Material) -> list[Part]:
     return out
 
 
-def _finish(category: str, parts: list[Part], supports: list[Support]) -> Furniture:
+def _finish(category: str, parts: list[Part], supports: list[Support],
+            round_footprint: bool = False) -> Furniture:
     """Re-centres parts and supports so the tight footprint is centred on the origin."""
     lo, hi = local_extents(parts)
     cx, cy = 0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1])
     parts = transform_parts(parts, (-cx, -cy), 0.0)
     supports = [s._replace(x0=s.x0 - cx, x1=s.x1 - cx, y0=s.y0 - cy, y1=s.y1 - cy) for s in supports]
-    return Furniture(category, parts, supports)
+    return Furniture(category, parts, supports, round_footprint)
 
 
 # ----------------------------------------------------------------------------- categories
@@ -355,6 +360,7 @@ def dining_table(rng: np.random.Generator) -> Furniture:
             cylinder((0, 0, 0.015), min(dx, dy) * 0.55, 0.03, leg_mat),
         ]
         supports = [Support(-0.33 * dx, 0.33 * dx, -0.33 * dy, 0.33 * dy, h, 0.6)]
+        round_top = dx == dy
     else:
         w, d = float(rng.uniform(1.1, 2.0)), float(rng.uniform(0.75, 1.0))
         parts = [box_from_bounds((-0.5 * w, -0.5 * d, h - t), (0.5 * w, 0.5 * d, h), mat)]
@@ -363,7 +369,8 @@ def dining_table(rng: np.random.Generator) -> Furniture:
             parts.append(box_from_bounds((-0.5 * w + 0.1, sy * (0.5 * d - 0.06) - 0.01, h - t - 0.08),
                                          (0.5 * w - 0.1, sy * (0.5 * d - 0.06) + 0.01, h - t), leg_mat))
         supports = [Support(-0.45 * w, 0.45 * w, -0.4 * d, 0.4 * d, h, 0.6)]
-    return _finish("dining_table", parts, supports)
+        round_top = False
+    return _finish("dining_table", parts, supports, round_top)
 
 
 def coffee_table(rng: np.random.Generator) -> Furniture:
@@ -381,6 +388,7 @@ def coffee_table(rng: np.random.Generator) -> Furniture:
                 cylinder((0.3 * dx * np.cos(a), 0.3 * dx * np.sin(a), 0.5 * (h - t)), 0.035, h - t, leg_mat)
             )
         supports = [Support(-0.3 * dx, 0.3 * dx, -0.3 * dx, 0.3 * dx, h, 0.5)]
+        round_top = True
     else:
         w, d = float(rng.uniform(0.8, 1.3)), float(rng.uniform(0.5, 0.75))
         parts = [box_from_bounds((-0.5 * w, -0.5 * d, h - t), (0.5 * w, 0.5 * d, h), mat)]
@@ -392,7 +400,8 @@ def coffee_table(rng: np.random.Generator) -> Furniture:
                 ),
             )
         supports = [Support(-0.45 * w, 0.45 * w, -0.4 * d, 0.4 * d, h, 0.5)]
-    return _finish("coffee_table", parts, supports)
+        round_top = False
+    return _finish("coffee_table", parts, supports, round_top)
 
 
 def chair(rng: np.random.Generator) -> Furniture:
@@ -515,7 +524,7 @@ def floor_lamp(rng: np.random.Generator) -> Furniture:
             (0, 0, h - 0.5 * shade_h), shade_d, shade_h, shade, taper=(1.0, float(rng.uniform(0.55, 0.85)))
         ),
     ]
-    return _finish("floor_lamp", parts, [])
+    return _finish("floor_lamp", parts, [], round_footprint=True)
 
 
 def tv_stand(rng: np.random.Generator) -> Furniture:
@@ -583,7 +592,7 @@ def plant(rng: np.random.Generator) -> Furniture:
         parts.append(cylinder((0, 0, z + 0.5 * seg), (big, big * rng.uniform(0.85, 1.0)), seg, leaf,
                               taper=(d_bot / big, d_top / big), yaw=float(rng.uniform(0, np.pi))))
         z += seg
-    return _finish("plant", parts, [])
+    return _finish("plant", parts, [], round_footprint=True)
 
 
 def ottoman(rng: np.random.Generator) -> Furniture:
@@ -610,7 +619,7 @@ def ottoman(rng: np.random.Generator) -> Furniture:
                     (0.3 * dia * np.cos(a), 0.3 * dia * np.sin(a), 0.5 * (h - 0.04)), 0.03, h - 0.04, mat
                 ),
             )
-    return _finish("ottoman", parts, [])
+    return _finish("ottoman", parts, [], round_footprint=style != 1)
 
 
 BUILDERS: dict[str, Callable[[np.random.Generator], Furniture]] = {

@@ -54,17 +54,28 @@ class PlacedObject:
         return self.furniture.category
 
     @property
+    def box_yaw(self) -> float:
+        """Yaw (radians) of the object's label box: its own, or 0 (the world axes) for a round
+        footprint (`Furniture.round_footprint`), whose square box shows no yaw in the grid."""
+        return 0.0 if self.furniture.round_footprint else float(self.yaw)
+
+    def box_extents(self) -> tuple[np.ndarray, np.ndarray]:
+        """(lo, hi) (3,) tight bounds of the parts, metres, in the label box's frame about the
+        object's origin (`box_yaw`)."""
+        return local_extents(self.furniture.parts, self.box_yaw - self.yaw)
+
+    @property
     def half_extents(self) -> np.ndarray:
-        """(3,) half sizes (w/2, l/2) and full height, metres, in the object frame."""
-        lo, hi = local_extents(self.furniture.parts)
+        """(3,) half sizes (w/2, l/2) and full height, metres, in the label box's frame."""
+        lo, hi = self.box_extents()
         return np.array([0.5 * (hi[0] - lo[0]), 0.5 * (hi[1] - lo[1]), hi[2]])
 
     @property
     def footprint(self) -> Footprint:
-        hw, hl, _ = self.half_extents
-        return Footprint(
-            float(self.position[0]), float(self.position[1]), float(hw), float(hl), float(self.yaw)
-        )
+        lo, hi = self.box_extents()
+        centre = self.position + rotate_xy(0.5 * (lo[:2] + hi[:2]), self.box_yaw)
+        return Footprint(float(centre[0]), float(centre[1]), float(0.5 * (hi[0] - lo[0])),
+                         float(0.5 * (hi[1] - lo[1])), self.box_yaw)
 
     def to_world(self, local_xy) -> np.ndarray:
         return rotate_xy(local_xy, self.yaw) + self.position

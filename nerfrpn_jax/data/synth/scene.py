@@ -18,7 +18,8 @@ from nerfrpn_jax.data.synth.corruption import corrupt_grid, parse_corruption
 from nerfrpn_jax.data.synth.voxelize import cubic_grid_frame, voxelize_alpha, voxel_albedo
 from nerfrpn_jax.data.synth.placement import MAX_OBJECTS, PlacedObject
 from nerfrpn_jax.data.synth.recipes import lay_out
-from nerfrpn_jax.data.synth.primitives import BACKGROUND, CLUTTER, PartTable, local_extents
+from nerfrpn_jax.data.synth.collision import rotate_xy
+from nerfrpn_jax.data.synth.primitives import BACKGROUND, CLUTTER, PartTable
 from nerfrpn_jax.data.synth.room import Room, make_room
 
 
@@ -75,14 +76,13 @@ class SynthScene:
 
 
 def object_box_world(obj: PlacedObject) -> np.ndarray:
-    """(7,) tight label box of an object's parts in its yaw frame, world metres (not canonical)."""
-    lo, hi = local_extents(obj.furniture.parts)
-    centre_local = 0.5 * (lo + hi)
-    c, s = np.cos(obj.yaw), np.sin(obj.yaw)
-    x = obj.position[0] + c * centre_local[0] - s * centre_local[1]
-    y = obj.position[1] + s * centre_local[0] + c * centre_local[1]
+    """(7,) tight label box of an object's parts in the frame of `PlacedObject.box_yaw` (its own
+    yaw, or the world axes for a round footprint), world metres (not canonical)."""
+    lo, hi = obj.box_extents()
+    centre = 0.5 * (lo + hi)
+    x, y = obj.position + rotate_xy(centre[:2], obj.box_yaw)
     size = hi - lo
-    return np.array([x, y, centre_local[2], size[0], size[1], size[2], obj.yaw], np.float64)
+    return np.array([x, y, centre[2], size[0], size[1], size[2], obj.box_yaw], np.float64)
 
 
 def generate_scene(

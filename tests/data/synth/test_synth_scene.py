@@ -238,3 +238,39 @@ def test_room_options():
         generate_scene(3, 24, room_type="garage")
     with pytest.raises(ValueError, match="size"):
         generate_scene(3, 24, room_size=(1.0, 3.0, 2.6))
+
+
+ROUND = ("plant", "floor_lamp", "ottoman", "coffee_table", "dining_table")
+
+
+def test_round_footprints_are_round():
+    """`Furniture.round_footprint` holds what it claims: the tight footprint has nearly the same
+    extents in every horizontal frame (within 20 %: a plant's leaves are ellipses up to 0.85)."""
+    from nerfrpn_jax.data.synth import furniture
+    from nerfrpn_jax.data.synth.primitives import local_extents
+
+    rng = np.random.default_rng(0)
+    seen = set()
+    for _ in range(60):
+        for category in ROUND:
+            f = furniture.build(category, rng)
+            if not f.round_footprint:
+                continue
+            seen.add(category)
+            sizes = np.array([np.subtract(*local_extents(f.parts, yaw)[::-1])[:2]
+                              for yaw in np.linspace(0.0, np.pi / 2, 7)])
+            assert sizes.max() <= 1.2 * sizes.min(), (category, sizes)
+    assert seen == set(ROUND)
+    assert not furniture.build("sofa", rng).round_footprint
+
+
+def test_round_objects_are_labelled_in_the_world_axes(scenes):
+    """Plants and floor lamps (always round) carry yaw 0 modulo pi/2, whatever their placement's
+    yaw: no yaw of their square box shows in the grid (`scene.object_box_world`)."""
+    found = 0
+    for scene in [*scenes, *(generate_scene(s, 40) for s in (21, 22, 23))]:
+        for box, category in zip(scene.boxes_world, scene.categories):
+            if category in ("plant", "floor_lamp"):
+                found += 1
+                assert abs(np.sin(2 * float(box[6]))) < 1e-6, (scene.name, category, box)
+    assert found >= 3
