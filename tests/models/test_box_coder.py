@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from nerfrpn_jax.boxes import box_corners_bev, canonicalize_boxes, rotated_iou_3d_elementwise
@@ -59,11 +59,16 @@ def test_round_trip_every_yaw():
 @settings(max_examples=60, deadline=None)
 @given(theta=st.floats(-7, 7), w=st.floats(0.5, 80), l=st.floats(0.5, 80), h=st.floats(0.5, 40),
        shift=st.floats(-5, 5))
+@example(theta=6.103515625e-05, w=1.0, l=33.0, h=1.0, shift=0.0)  # snapped: a 33 x 1 box turned 6e-5
 def test_round_trip_property(theta, w, l, h, shift):
+    """Decoding the encoding gives the box back, as snapped (`bc.snap_yaw`: a yaw within
+    1e-4 rad of an axis is encoded as on it, which costs a long thin box up to ~0.1 % IoU)."""
     box = np.array([[40.0, 30.0, 20.0, w, l, h, theta]], np.float32)
     anchor = np.array([[20 + shift, 10.0, 5.0, 60.0, 50 - shift, 35.0]], np.float32)
     out = _roundtrip(box, anchor)
-    assert float(_iou(out, box)[0]) > 0.999
+    snapped = box.copy()
+    snapped[0, 6] = float(bc.snap_yaw(jnp.float32(theta)))
+    assert float(_iou(out, snapped)[0]) > 0.999
 
 
 def test_decoded_yaw_range_and_hull():
