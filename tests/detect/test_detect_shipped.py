@@ -29,7 +29,8 @@ def test_shipped_model_loads_and_detects_unseen_rooms():
         gts.append(scene.boxes_voxel)
     metrics = evaluate_proposals(preds, scores, gts, top_ks=(300,), iou_thresholds=(0.25, 0.5))
     # On these three rooms (38 boxes) the shipped model gives recall@0.25 0.947 (36 / 38),
-    # AP@0.25 0.780, recall@0.5 0.658 (25 / 38) and AP@0.5 0.505 (CPU); on the 36-room test split
+    # AP@0.25 0.865, recall@0.5 0.763 (29 / 38) and AP@0.5 0.640 (CPU; 0.780 / 0.658 / 0.505
+    # before round objects were boxed in the world axes); on the 36-room test split
     # 0.957 / 0.833 at 0.25 (README). The thresholds sit a few points under: one more box lost
     # at 0.25 passes, two fail; a broken checkpoint, padding or density path gives far less.
     assert metrics["recall_25"] >= 0.9, metrics
