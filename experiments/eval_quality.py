@@ -40,6 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from nerfrpn_jax import files
+from nerfrpn_jax.boxes import yaw_from_axis
 from nerfrpn_jax.data import layout
 from nerfrpn_jax.evaluation import blocked_rotated_iou_3d, evaluate_proposals
 from nerfrpn_jax.evaluation.recall import greedy_match_ious
@@ -54,8 +55,7 @@ PROTOCOL_TOP_K = 2500
 
 def axis_distance_deg(theta) -> np.ndarray:
     """Degrees from the nearest axis direction, in [0, 45]."""
-    quarter = math.pi / 2
-    return np.degrees(np.abs((np.asarray(theta, np.float64) + quarter / 2) % quarter - quarter / 2))
+    return np.degrees(yaw_from_axis(np.asarray(theta, np.float64)))
 
 
 def read_saved(folder: Path) -> list[dict]:

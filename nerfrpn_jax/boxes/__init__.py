@@ -16,6 +16,7 @@ from nerfrpn_jax.boxes.convention import (
     canonicalize_boxes,
     validate_boxes,
     wrap_angle,
+    yaw_from_axis,
 )
 from nerfrpn_jax.boxes.iou import (
     aligned_iou_3d,

@@ -90,6 +90,13 @@ def wrap_angle(theta, period: float = np.pi, start: float = -np.pi / 2):
     return theta - xp.floor((theta - start) / period) * period
 
 
+def yaw_from_axis(theta):
+    """(...) radians in [0, pi/4]: how far a yaw is from the nearest axis direction (a box is
+    itself turned by pi/2 with w and l swapped, so yaws count modulo pi/2). numpy or jnp."""
+    quarter = np.pi / 2
+    return abs((theta + quarter / 2) % quarter - quarter / 2)
+
+
 def canonicalize_boxes(boxes):
     """Returns the canonical parameterisation: ``w >= l`` and theta in [-pi/2, pi/2).
 

@@ -34,6 +34,7 @@ from typing import Sequence
 import jax
 import jax.numpy as jnp
 
+from nerfrpn_jax.boxes import convention as cv
 from nerfrpn_jax.models import box_coder
 from nerfrpn_jax.models.anchor_targets import ensure_gt_rows
 from nerfrpn_jax.models.fcos_head import level_locations
@@ -109,9 +110,7 @@ def assign_locations(locations, strides, size_ranges, location_valid, gt_boxes, 
     assigned = jnp.take_along_axis(dist, matched[:, None, None], axis=1)[:, 0]  # (N, 6)
     box = jnp.concatenate([assigned / strides[:, None], offsets[matched]], axis=-1)
     box = jnp.where(labels[:, None], box, 0.0)
-    quarter = math.pi / 2
-    theta = box_coder.snap_yaw(gt_boxes[:, 6], snap_tol)
-    yaw_from_axis = jnp.abs(jnp.mod(theta + quarter / 2, quarter) - quarter / 2)  # (M,)
+    yaw_from_axis = cv.yaw_from_axis(box_coder.snap_yaw(gt_boxes[:, 6], snap_tol))  # (M,)
     return {
         "labels": labels,
         "box": box,

@@ -1,3 +1,4 @@
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -121,3 +122,12 @@ def test_numpy_in_numpy_out_jax_in_jax_out():
         np.testing.assert_allclose(host, np.asarray(dev), rtol=1e-5, atol=1e-4)
     jitted = jax.jit(cv.axis_aligned_hull)(jnp.asarray(boxes64, jnp.float32))
     np.testing.assert_allclose(np.asarray(jitted), cv.axis_aligned_hull(boxes64), atol=1e-4)
+
+
+def test_yaw_from_axis_hand_worked():
+    from nerfrpn_jax.boxes import yaw_from_axis
+
+    theta = np.radians([0.0, 10.0, -10.0, 44.0, 46.0, 90.0, 100.0, -135.0])
+    expected = np.radians([0.0, 10.0, 10.0, 44.0, 44.0, 0.0, 10.0, 45.0])
+    np.testing.assert_allclose(yaw_from_axis(theta), expected, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(yaw_from_axis(jnp.asarray(theta, jnp.float32))), expected, atol=1e-6)
