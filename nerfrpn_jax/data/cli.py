@@ -1,6 +1,7 @@
 """`nerfrpn data ...`: make the synthetic dataset, validate a dataset on disk, merge datasets.
 
   nerfrpn data synth --out OUT --num-scenes N --seed S --max-res R [--images] [--preview] [--corrupt SPEC]
+      [--room-yaw SPEC]
   nerfrpn data validate --data-root DIR --split-file F [--density MODE] [--json]
   nerfrpn data merge --out OUT --source DIR[,prefix=P][,split=S][,repeat=K] [--source ...] [--copy]
   nerfrpn data build --out ROOT --num-scenes N --seed S [--max-res R] [--stop-after STAGE] [multi-process
@@ -57,6 +58,11 @@ def register(subparsers) -> None:
         "--corrupt", nargs="?", const="nerf", default=None, metavar="SPEC",
         help="NeRF-like corruption of the grids: 'nerf' (default when the flag has no value), 'none', "
              "or name=value pairs such as 'blur=1.0,floaters=20,hollow=2,noise=0.03'",
+    )
+    synth.add_argument(
+        "--room-yaw", default="none", metavar="SPEC",
+        help="how each room stands in the grid: 'none' (walls along the grid axes, default), "
+             "'uniform' (a yaw per room in [-45, 45) degrees) or a fixed angle in degrees",
     )
     synth.add_argument("--views-general", type=argtypes.positive_int, default=100, help="general views per room (default 100)")
     synth.add_argument(
@@ -134,7 +140,7 @@ def run_synth(args: argparse.Namespace) -> int:
         )
         config = SynthConfig(
             num_scenes=args.num_scenes, seed=args.seed, max_res=args.max_res, images=args.images,
-            preview=args.preview, corrupt=args.corrupt, views=views,
+            preview=args.preview, corrupt=args.corrupt, room_yaw=args.room_yaw, views=views,
         )
     except ValueError as e:
         raise InputError(str(e)) from e

@@ -56,6 +56,10 @@ def _check_synth(meta_path: str, synth_config) -> None:
     """InputError when the existing synth stage was made with another config."""
     with open(meta_path) as f:
         found = json.load(f).get("config") or {}
+    # an option a root predates counts as its default (e.g. room_yaw "none")
+    defaults = {f.name: f.default for f in dataclasses.fields(synth_config)
+                if f.default is not dataclasses.MISSING and not dataclasses.is_dataclass(f.default)}
+    found = {**defaults, **found}
     wanted = json.loads(json.dumps(dataclasses.asdict(synth_config)))
     if found != wanted:
         diff = sorted(k for k in set(wanted) | set(found) if found.get(k) != wanted.get(k))
@@ -71,6 +75,7 @@ def build_dataset(
     num_scenes: int,
     seed: int = 0,
     max_res: int = 64,
+    room_yaw: str = "none",
     steps: Optional[int] = None,
     scenes_per_step: int = 4,
     image_size: int = 128,
@@ -85,7 +90,7 @@ def build_dataset(
 
     Args:
       root: output folder (shared by all processes).
-      num_scenes, seed, max_res: as ``nerfrpn data synth`` (max_res voxels along each
+      num_scenes, seed, max_res, room_yaw: as ``nerfrpn data synth`` (max_res voxels along each
         grid's longest side; the NeRF grids reuse the oracle grids' frames).
       steps, scenes_per_step: NeRF training steps (None: `TrainConfig`'s) and K of fit-many.
       image_size, views_general, views_per_object: the renders (`ViewConfig`).
@@ -118,7 +123,11 @@ def build_dataset(
     synth, runs = os.path.join(root, SYNTH_DIR), os.path.join(root, RUNS_DIR)
     nerf, merged = os.path.join(root, NERF_DIR), os.path.join(root, MERGED_DIR)
     views = ViewConfig(general=views_general, per_object=views_per_object, size=image_size)
-    synth_config = SynthConfig(num_scenes=num_scenes, seed=seed, max_res=max_res, images=True, views=views)
+    try:
+        synth_config = SynthConfig(num_scenes=num_scenes, seed=seed, max_res=max_res, images=True,
+                                   room_yaw=room_yaw, views=views)
+    except ValueError as e:
+        raise InputError(str(e)) from e
     meta = os.path.join(synth, META_FILE)
     made = os.path.isfile(meta)
     if made:

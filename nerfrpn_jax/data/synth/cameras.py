@@ -105,9 +105,7 @@ def world_rays(intr: Intrinsics, c2w: np.ndarray) -> tuple[np.ndarray, np.ndarra
 
 def _clear(scene, points: np.ndarray) -> np.ndarray:
     """(N,) bool: inside the room interior (0.25 m off walls/ceiling) and CLEARANCE from all parts."""
-    lo = scene.room.interior_min + np.array([0.25, 0.25, 0.2])
-    hi = scene.room.interior_max - np.array([0.25, 0.25, 0.25])
-    inside = ((points > lo) & (points < hi)).all(axis=1)
+    inside = scene.room.inside(points, margin_lo=(0.25, 0.25, 0.2), margin_hi=0.25)
     clear = np.zeros(len(points), bool)
     if inside.any():
         clear[inside] = scene.parts.signed_distance(points[inside]).min(axis=1) > CLEARANCE
@@ -121,7 +119,7 @@ def _centre_distance(mesh: RoomMesh, eyes: np.ndarray, targets: np.ndarray) -> t
 
 
 def general_views(scene, rng: np.random.Generator, n: int, max_tries: int = 60) -> list[np.ndarray]:
-    """n eye-height views spread over the room (positions stratified by a jittered grid)."""
+    """n eye-height views spread over the room (positions drawn in the room frame, world poses)."""
     lo = scene.room.interior_min[:2] + 0.3
     hi = scene.room.interior_max[:2] - 0.3
     h = scene.room.size[2]
@@ -133,6 +131,7 @@ def general_views(scene, rng: np.random.Generator, n: int, max_tries: int = 60) 
             break
         m = 4 * (n - len(out))
         eyes = np.concatenate([rng.uniform(lo, hi, (m, 2)), rng.uniform(eye_lo, eye_hi, (m, 1))], axis=1)
+        eyes = scene.room.to_world(eyes)
         eyes = eyes[_clear(scene, eyes)]
         if len(eyes) == 0:
             continue

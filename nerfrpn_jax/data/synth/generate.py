@@ -44,6 +44,8 @@ class SynthConfig:
       images: also render posed images (nerf/<scene>/).
       preview: also write preview/<scene>.png.
       corrupt: corruption spec (see `corruption.parse_corruption`) or None.
+      room_yaw: how each room stands in the grid (`scene_room_yaw`): "none" (walls along the
+        grid axes), "uniform" (a yaw per room, U[-45, 45) degrees), or a fixed angle in degrees.
       views: image options.
     """
 
@@ -53,6 +55,7 @@ class SynthConfig:
     images: bool = False
     preview: bool = False
     corrupt: str | None = None
+    room_yaw: str = "none"
     views: ViewConfig = ViewConfig()
 
     def __post_init__(self):
@@ -60,6 +63,7 @@ class SynthConfig:
             raise ValueError(f"SynthConfig: num_scenes must be >= 1, found {self.num_scenes}")
         if self.max_res < 8:
             raise ValueError(f"SynthConfig: max_res must be >= 8, found {self.max_res}")
+        scene_room_yaw(self.room_yaw, 0)  # validates the spec
 
 
 def scene_name(index: int) -> str:
@@ -69,6 +73,29 @@ def scene_name(index: int) -> str:
 def scene_seed(seed: int, index: int) -> int:
     """The generator seed of scene ``index`` of a dataset with seed ``seed``."""
     return int(np.random.SeedSequence([int(seed), int(index)]).generate_state(1)[0])
+
+
+def scene_room_yaw(spec: str, seed: int) -> float:
+    """The room yaw (radians) of the scene with generator seed ``seed`` under ``spec``
+    (`SynthConfig.room_yaw`); "uniform" draws from a stream of its own, so the layout of a
+    seed is the same with every spec.
+
+    Raises:
+      ValueError: for a spec that is none of "none", "uniform" or a finite number of degrees.
+    """
+    spec = str(spec).strip().lower()
+    if spec == "none":
+        return 0.0
+    if spec == "uniform":
+        rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x59415721]))
+        return float(rng.uniform(-np.pi / 4, np.pi / 4))
+    try:
+        degrees = float(spec)
+    except ValueError:
+        degrees = float("nan")
+    if not np.isfinite(degrees):
+        raise ValueError(f"room yaw must be 'none', 'uniform' or degrees, found {spec!r}")
+    return float(np.radians(degrees))
 
 
 def split_names(names: list[str], seed: int) -> tuple[list[str], list[str], list[str]]:
@@ -90,7 +117,9 @@ def make_one(out: str, index: int, config: SynthConfig) -> dict:
 
     t0 = time.perf_counter()
     name = scene_name(index)
-    scene = generate_scene(scene_seed(config.seed, index), config.max_res, name=name, corrupt=config.corrupt)
+    seed = scene_seed(config.seed, index)
+    scene = generate_scene(seed, config.max_res, name=name, corrupt=config.corrupt,
+                           room_yaw=scene_room_yaw(config.room_yaw, seed))
     t_grid = time.perf_counter() - t0
     save_scene(
         out, name, scene.rgbsigma, scene.frame.bbox_min, scene.frame.bbox_max, scene.boxes_voxel,
@@ -99,6 +128,7 @@ def make_one(out: str, index: int, config: SynthConfig) -> dict:
             "seed": np.int64(scene.seed),
             "room_type": np.array(scene.room_type),
             "room_size": scene.room.size.astype(np.float32),
+            "room_yaw": np.float32(scene.room.yaw),
             "boxes_world": scene.boxes_world,
         },
     )
@@ -110,6 +140,7 @@ def make_one(out: str, index: int, config: SynthConfig) -> dict:
         "categories": scene.categories,
         "resolution": list(scene.frame.resolution),
         "room_size": [round(float(v), 4) for v in scene.room.size],
+        "room_yaw_deg": round(float(np.degrees(scene.room.yaw)), 4),
         "grid_seconds": round(t_grid, 4),
     }
     if config.images:

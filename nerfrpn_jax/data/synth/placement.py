@@ -42,12 +42,15 @@ class PlacedObject:
       position: (2,) world xy (metres) of the object's origin.
       yaw: radians about +z.
       wall: index of the wall it is backed onto, or -1.
+      axes_yaw: yaw (radians) of the world's axes in the frame it is placed in: 0, or minus the
+        turn of a room laid out in its own frame and then turned (`room.Room.turned`).
     """
 
     furniture: fur.Furniture
     position: np.ndarray
     yaw: float
     wall: int = -1
+    axes_yaw: float = 0.0
 
     @property
     def category(self) -> str:
@@ -55,9 +58,15 @@ class PlacedObject:
 
     @property
     def box_yaw(self) -> float:
-        """Yaw (radians) of the object's label box: its own, or 0 (the world axes) for a round
-        footprint (`Furniture.round_footprint`), whose square box shows no yaw in the grid."""
-        return 0.0 if self.furniture.round_footprint else float(self.yaw)
+        """Yaw (radians) of the object's label box: its own, or the world axes' (``axes_yaw``)
+        for a round footprint (`Furniture.round_footprint`), whose square box shows no yaw in
+        the grid."""
+        return float(self.axes_yaw) if self.furniture.round_footprint else float(self.yaw)
+
+    def turned(self, yaw: float) -> "PlacedObject":
+        """The object turned with its room by ``yaw`` radians about +z through the origin."""
+        return dataclasses.replace(self, position=rotate_xy(self.position, yaw), yaw=self.yaw + yaw,
+                                   axes_yaw=self.axes_yaw + yaw)
 
     def box_extents(self) -> tuple[np.ndarray, np.ndarray]:
         """(lo, hi) (3,) tight bounds of the parts, metres, in the label box's frame about the
@@ -87,9 +96,11 @@ class PlacedObject:
 class Layout:
     """Mutable placement state of one room: labelled objects, clutter parts."""
 
-    def __init__(self, room: Room, rng: np.random.Generator, max_objects: int = MAX_OBJECTS):
+    def __init__(self, room: Room, rng: np.random.Generator, max_objects: int = MAX_OBJECTS,
+                 axes_yaw: float = 0.0):
         self.room = room
         self.rng = rng
+        self.axes_yaw = float(axes_yaw)  # `PlacedObject.axes_yaw` of every object placed
         self.max_objects = max_objects
         self.objects: list[PlacedObject] = []
         self.clutter: list[Part] = []
@@ -141,7 +152,7 @@ class Layout:
             )
             gap = BASEBOARD_DEPTH + (0.0 if self.rng.random() < 0.4 else self.rng.uniform(0.0, 0.04))
             pos = w.origin + w.tangent * s + w.normal * (depth + gap)
-            obj = self.add(PlacedObject(furniture, pos, w.yaw + tilt, w.index))
+            obj = self.add(PlacedObject(furniture, pos, w.yaw + tilt, w.index, self.axes_yaw))
             if obj is not None:
                 return obj
         return None
@@ -161,7 +172,7 @@ class Layout:
                 yaw = float(self.rng.integers(4) * np.pi / 2 + self.rng.normal(0.0, 0.03))
             else:
                 yaw = float(self.rng.uniform(-np.pi, np.pi))
-            obj = self.add(PlacedObject(furniture, pos, yaw))
+            obj = self.add(PlacedObject(furniture, pos, yaw, axes_yaw=self.axes_yaw))
             if obj is not None:
                 return obj
         return None
@@ -178,7 +189,7 @@ class Layout:
                 yaw = float(np.arctan2(pos[0], -pos[1]))  # facing the room centre
             else:
                 yaw = float(self.rng.uniform(-np.pi, np.pi))
-            obj = self.add(PlacedObject(furniture, pos, yaw))
+            obj = self.add(PlacedObject(furniture, pos, yaw, axes_yaw=self.axes_yaw))
             if obj is not None:
                 return obj
         return None
@@ -189,7 +200,8 @@ class Layout:
         """Places the object at ``offset_local`` (metres, anchor frame) with yaw anchor + rel_yaw."""
         pos = anchor.to_world(offset_local)
         return self.add(
-            PlacedObject(furniture, pos, anchor.yaw + rel_yaw, anchor.wall if rel_yaw == 0 else -1)
+            PlacedObject(furniture, pos, anchor.yaw + rel_yaw, anchor.wall if rel_yaw == 0 else -1,
+                         self.axes_yaw)
         )
 
 

@@ -21,10 +21,11 @@ def overview_camera(scene) -> np.ndarray:
             eye = np.array(
                 [sx * (0.5 * scene.room.size[0] - 0.35), sy * (0.5 * scene.room.size[1] - 0.35), hi[2] - 0.35]
             )
+            eye = scene.room.to_world(eye)
             clearance = scene.parts.signed_distance(eye[None]).min()
             if best is None or clearance > best[0]:
                 best = (clearance, eye)
-    target = np.array([0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1]), 0.6])
+    target = scene.room.to_world(np.array([0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1]), 0.6]))
     return look_at(best[1], target)
 
 

@@ -250,8 +250,11 @@ _FILLERS = (
 
 
 def lay_out(room: Room, rng: np.random.Generator, room_type: str | None = None,
-            target: int | None = None) -> tuple[str, Layout]:
+            target: int | None = None, axes_yaw: float = 0.0) -> tuple[str, Layout]:
     """Places 4..20 labelled objects and their clutter. Returns (room type, layout).
+
+    ``axes_yaw``: the world axes' yaw in the room frame (minus the turn the room will get), in
+    which round objects are boxed and collide (`placement.PlacedObject.axes_yaw`).
 
     Raises:
       RuntimeError: if fewer than `MIN_OBJECTS` fit after the fillers (rooms are >= 3 m wide,
@@ -264,7 +267,7 @@ def lay_out(room: Room, rng: np.random.Generator, room_type: str | None = None,
     area = float(room.size[0] * room.size[1])
     if target is None:
         target = int(np.clip(round(area * rng.uniform(0.28, 0.5)), MIN_OBJECTS, MAX_OBJECTS))
-    lay = Layout(room, rng, max_objects=MAX_OBJECTS)
+    lay = Layout(room, rng, max_objects=MAX_OBJECTS, axes_yaw=axes_yaw)
     first, others = ROOM_TYPES[room_type]
     first(lay)
     used: set[str] = set()

@@ -1,7 +1,9 @@
 """The room shell (never labelled): floor, four walls, optional ceiling, door, windows.
 
-World frame (metres, z up): the interior is ``[-Lx/2, Lx/2] x [-Ly/2, Ly/2] x [0, H]`` with
-the floor at z = 0. Walls are solid slabs of thickness `WALL_THICKNESS` outside the
+Room frame (metres, z up): the interior is ``[-Lx/2, Lx/2] x [-Ly/2, Ly/2] x [0, H]`` with
+the floor at z = 0. The room is laid out in this frame; `Room.turned` then turns it by a yaw
+about +z to stand in the world (the grid's frame) at an angle, as a real room stands in a NeRF's
+arbitrary frame. ``Room.yaw`` is that turn (0: the room frame is the world frame). Walls are solid slabs of thickness `WALL_THICKNESS` outside the
 interior, so the grid (which spans the interior grown by `GRID_MARGIN`) sees them as thin
 solid layers, like the walls of a reconstructed room.
 
@@ -18,7 +20,7 @@ import dataclasses
 import numpy as np
 
 from nerfrpn_jax.data.synth.furniture import metal, paint, wood
-from nerfrpn_jax.data.synth.primitives import Part, box_from_bounds, cylinder
+from nerfrpn_jax.data.synth.primitives import Part, box_from_bounds, cylinder, transform_parts
 from nerfrpn_jax.data.synth.textures import CHECKER, NOISE, PLAIN, PLANKS, STRIPES, Material
 
 WALL_THICKNESS = 0.15  # metres, also the floor and ceiling slab thickness
@@ -32,7 +34,7 @@ class Wall:
 
     Attributes:
       index: 0 south, 1 east, 2 north, 3 west.
-      origin: (2,) world xy of the wall's midpoint on the interior face.
+      origin: (2,) room-frame xy of the wall's midpoint on the interior face.
       tangent: (2,) unit vector along the wall (the local x of an object backed onto it).
       normal: (2,) unit inward normal (an object's front direction).
       length: interior length along the wall, metres.
@@ -52,7 +54,7 @@ class Wall:
 
 @dataclasses.dataclass(frozen=True)
 class KeepOut:
-    """A world-space axis-aligned box no labelled object may enter (doorways, windows).
+    """A room-frame axis-aligned box no labelled object may enter (doorways, windows).
 
     ``lo``, ``hi``: (3,) metres. An object conflicts if its footprint overlaps the box's
     footprint and its top is above ``lo[2]``.
@@ -70,11 +72,15 @@ class Room:
       size: (3,) interior (Lx, Ly, H) in metres.
       has_ceiling: whether the ceiling slab exists.
       parts: background parts in world metres.
-      keepouts: regions furniture must avoid (in front of doors, on windows).
+      keepouts: regions furniture must avoid (in front of doors, on windows), room frame.
       light_position: (3,) world position of the main (ceiling) light, metres.
       openings: doors and windows as (wall index, s0, s1, z0, z1): the interval [s0, s1] of
         the wall coordinate (metres along `Wall.tangent` from its origin) and the heights
         they occupy, so wall decorations and baseboards can avoid them.
+      yaw: radians CCW about +z from the room frame to the world (`turned`).
+
+    The layout helpers (`walls`, ``keepouts``, ``openings``, `interior_min` / `interior_max`)
+    are in the room frame; ``parts``, ``light_position``, `grid_min` / `grid_max` are world.
     """
 
     size: np.ndarray
@@ -83,23 +89,56 @@ class Room:
     keepouts: list[KeepOut]
     light_position: np.ndarray
     openings: list[tuple[int, float, float, float, float]]
+    yaw: float = 0.0
 
     @property
     def interior_min(self) -> np.ndarray:
+        """(3,) lower corner of the interior, room frame, metres."""
         return np.array([-0.5 * self.size[0], -0.5 * self.size[1], 0.0])
 
     @property
     def interior_max(self) -> np.ndarray:
         return np.array([0.5 * self.size[0], 0.5 * self.size[1], self.size[2]])
 
+    def to_world(self, points) -> np.ndarray:
+        """(..., 3) room-frame points -> world metres."""
+        return _turn(points, self.yaw)
+
+    def to_room(self, points) -> np.ndarray:
+        """(..., 3) world points -> room frame metres."""
+        return _turn(points, -self.yaw)
+
+    def inside(self, points, margin_lo=0.0, margin_hi=0.0) -> np.ndarray:
+        """(...) bool: world points strictly inside the interior shrunk by ``margin_lo`` at its
+        lower faces and ``margin_hi`` at its upper ones (metres, scalars or (3,))."""
+        q = self.to_room(points)
+        lo = self.interior_min + np.asarray(margin_lo, np.float64)
+        hi = self.interior_max - np.asarray(margin_hi, np.float64)
+        return ((q > lo) & (q < hi)).all(axis=-1)
+
     @property
     def grid_min(self) -> np.ndarray:
-        """World lower corner (metres) of the box the oracle grid must cover."""
-        return self.interior_min - GRID_MARGIN
+        """World lower corner (metres) of the box the oracle grid must cover: the axis-aligned
+        hull of the interior grown by `GRID_MARGIN`, turned by ``yaw``."""
+        return self._grid_corners().min(axis=0)
 
     @property
     def grid_max(self) -> np.ndarray:
-        return self.interior_max + GRID_MARGIN
+        return self._grid_corners().max(axis=0)
+
+    def _grid_corners(self) -> np.ndarray:
+        lo, hi = self.interior_min - GRID_MARGIN, self.interior_max + GRID_MARGIN
+        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        return self.to_world(corners)
+
+    def turned(self, yaw: float) -> "Room":
+        """This room (yaw 0) turned by ``yaw`` radians about +z through the interior's centre
+        axis: parts and light move, the room-frame helpers stay."""
+        if self.yaw != 0.0:
+            raise ValueError(f"Room.turned: the room is already turned (yaw {self.yaw})")
+        return dataclasses.replace(
+            self, parts=transform_parts(self.parts, (0.0, 0.0), yaw),
+            light_position=_turn(self.light_position, yaw), yaw=float(yaw))
 
     def walls(self) -> list[Wall]:
         lx, ly = 0.5 * self.size[0], 0.5 * self.size[1]
@@ -112,6 +151,13 @@ class Room:
         return [
             Wall(i, np.array(o), np.array(t), np.array(n), float(L)) for i, (o, t, n, L) in enumerate(spec)
         ]
+
+
+def _turn(points, yaw: float) -> np.ndarray:
+    """(..., 3) points turned by ``yaw`` radians CCW about +z."""
+    p = np.asarray(points, np.float64)
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.stack([c * p[..., 0] - s * p[..., 1], s * p[..., 0] + c * p[..., 1], p[..., 2]], axis=-1)
 
 
 def _wall_box(

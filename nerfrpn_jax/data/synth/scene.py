@@ -4,6 +4,11 @@ The whole scene is a deterministic function of ``(seed, max_res, room options, c
 the room shell, the furniture layout and clutter, the parts' textures, the oracle grid and
 its corruption all draw from streams derived from ``seed`` (the grid resolution never
 changes the layout, so the same seed at max-res 64 and 160 is the same room).
+
+``room_yaw`` turns the finished room about +z before it is gridded: the walls, and with them
+every wall-aligned bed, sofa and wardrobe, then stand at that yaw in the grid, as rooms do in a
+NeRF's arbitrary frame. Round objects are boxed in the world axes, so they collide in those
+during the layout; apart from them the layout does not depend on it (same seed, same room).
 """
 
 from __future__ import annotations
@@ -19,7 +24,7 @@ from nerfrpn_jax.data.synth.voxelize import cubic_grid_frame, voxelize_alpha, vo
 from nerfrpn_jax.data.synth.placement import MAX_OBJECTS, PlacedObject
 from nerfrpn_jax.data.synth.recipes import lay_out
 from nerfrpn_jax.data.synth.collision import rotate_xy
-from nerfrpn_jax.data.synth.primitives import BACKGROUND, CLUTTER, PartTable
+from nerfrpn_jax.data.synth.primitives import BACKGROUND, CLUTTER, PartTable, transform_parts
 from nerfrpn_jax.data.synth.room import Room, make_room
 
 
@@ -94,6 +99,7 @@ def generate_scene(
     room_size=None,
     has_ceiling: bool | None = None,
     corrupt: str | dict | None = None,
+    room_yaw: float = 0.0,
     supersample: int = 4,
 ) -> SynthScene:
     """Generates one room.
@@ -106,6 +112,7 @@ def generate_scene(
       room_size: optional (Lx, Ly, H) interior metres (default: random 3-8 x 3-8 x 2.5-3.2).
       has_ceiling: force the ceiling on/off (default random, 70 % on).
       corrupt: corruption spec (see `corruption.parse_corruption`), None for the clean oracle.
+      room_yaw: radians CCW about +z by which the room stands turned in the world (module doc).
       supersample: sub-samples per axis for the occupancy of round parts.
     """
     seed = int(seed)
@@ -114,16 +121,21 @@ def generate_scene(
         np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(3)
     )
     room = make_room(layout_rng, room_size, has_ceiling)
-    room_type, lay = lay_out(room, layout_rng, room_type)
+    room_type, lay = lay_out(room, layout_rng, room_type, axes_yaw=-room_yaw)
+    objects, clutter = list(lay.objects), list(lay.clutter)
+    if room_yaw != 0.0:
+        room = room.turned(room_yaw)
+        objects = [o.turned(room_yaw) for o in objects]
+        clutter = transform_parts(clutter, (0.0, 0.0), room_yaw)
     parts, owners = list(room.parts), [BACKGROUND] * len(room.parts)
-    for k, obj in enumerate(lay.objects):
+    for k, obj in enumerate(objects):
         world = obj.world_parts()
         parts += world
         owners += [k] * len(world)
-    parts += lay.clutter
-    owners += [CLUTTER] * len(lay.clutter)
+    parts += clutter
+    owners += [CLUTTER] * len(clutter)
     table = PartTable.from_parts(parts, owners, seed=int(texture_rng.integers(2**31 - 1)))
-    boxes_world = padded_box_op(canonicalize_boxes, np.stack([object_box_world(o) for o in lay.objects]))
+    boxes_world = padded_box_op(canonicalize_boxes, np.stack([object_box_world(o) for o in objects]))
     frame = cubic_grid_frame(room.grid_min, room.grid_max, max_res)
     alpha, part_id = voxelize_alpha(table, frame, supersample)
     rgb = voxel_albedo(table, frame, part_id)
@@ -136,9 +148,9 @@ def generate_scene(
         seed=seed,
         room_type=room_type,
         room=room,
-        objects=list(lay.objects),
+        objects=objects,
         parts=table,
-        categories=[o.category for o in lay.objects],
+        categories=[o.category for o in objects],
         boxes_world=boxes_world,
         boxes_voxel=boxes_voxel,
         frame=frame,
@@ -163,6 +175,11 @@ def _interior_mask(frame: GridFrame, room: Room) -> np.ndarray:
     axes = [
         frame.bbox_min[a] + (np.arange(frame.resolution[a]) + 0.5) * frame.voxel_size[a] for a in range(3)
     ]
-    lo, hi = room.interior_min, room.interior_max
-    inside = [(ax > lo[a]) & (ax < hi[a]) for a, ax in enumerate(axes)]
-    return inside[0][:, None, None] & inside[1][None, :, None] & inside[2][None, None, :]
+    if room.yaw == 0.0:
+        lo, hi = room.interior_min, room.interior_max
+        inside = [(ax > lo[a]) & (ax < hi[a]) for a, ax in enumerate(axes)]
+        return inside[0][:, None, None] & inside[1][None, :, None] & inside[2][None, None, :]
+    xy = np.stack(np.meshgrid(axes[0], axes[1], [0.5 * room.size[2]], indexing="ij"), axis=-1)[:, :, 0]
+    in_xy = room.inside(xy)
+    in_z = (axes[2] > 0.0) & (axes[2] < room.size[2])
+    return in_xy[:, :, None] & in_z[None, None, :]

@@ -16,6 +16,8 @@ given as ``bbox_min`` / ``bbox_max`` (and ``grid_resolution``). Depth in metres 
 ``test_every``-th general view) are listed in ``test_filenames`` (= ``val_filenames``);
 the others in ``train_filenames``. Each frame also records ``kind`` ("general" or
 "closeup") and ``object_index`` (the framed object's box index, -1 for general views).
+``room_min`` / ``room_max`` are the interior in the room's own frame, which stands turned by
+``room_yaw`` radians about +z in the world (`room.Room`).
 """
 
 from __future__ import annotations
@@ -107,6 +109,7 @@ def write_nerf_scene(scene, out_dir, views: ViewConfig = ViewConfig(), progress:
         "grid_resolution": list(scene.frame.resolution),
         "room_min": scene.room.interior_min.tolist(),
         "room_max": scene.room.interior_max.tolist(),
+        "room_yaw": scene.room.yaw,
         "light_position": scene.room.light_position.tolist(),
         "scene": scene.name,
         "seed": scene.seed,

@@ -23,9 +23,12 @@ def owner_grid(scene) -> np.ndarray:
     return np.where(scene.part_id >= 0, owner, EMPTY).astype(np.int32)
 
 
+TURNED = 0.6  # room_yaw (radians) of the fixture's last room
+
+
 @pytest.fixture(scope="module")
 def scenes():
-    return [generate_scene(s, 40) for s in SEEDS]
+    return [generate_scene(s, 40) for s in SEEDS] + [generate_scene(14, 40, room_yaw=TURNED)]
 
 
 def _object_parts(scene, k):
@@ -190,9 +193,9 @@ def test_boxes_contain_their_voxels(scenes):
             assert near[mine].all(), (scene.name, k)
             inside = (local <= 0.5 * b[3:6]).all(axis=1)
             box_means.append(alpha[inside].mean())
-        lo = np.asarray(scene.frame.world_to_voxel_points(scene.room.interior_min)) + 1.0
-        hi = np.asarray(scene.frame.world_to_voxel_points(scene.room.interior_max)) - 1.0
-        free = ((idx > lo) & (idx < hi)).all(axis=1) & ~near_any
+        vs = scene.frame.voxel_size[0]
+        world = np.asarray(scene.frame.voxel_to_world_points(idx))
+        free = scene.room.inside(world, margin_lo=vs, margin_hi=vs) & ~near_any
         assert free.mean() > 0.2
         free_mean = alpha[free].mean()
         assert free_mean < 0.01, free_mean
@@ -227,6 +230,49 @@ def test_corrupted_scene_keeps_labels():
     assert np.array_equal(noisy.rgbsigma, again.rgbsigma)
     assert not np.array_equal(clean.alpha, noisy.alpha)
     assert noisy.corruption == {"hollow": 2.0, "blur": 0.7, "floaters": 12.0, "noise": 0.03}
+
+
+def test_a_turned_room_stands_at_its_yaw(scenes):
+    """room_yaw turns the finished room: the shell's voxels lie on the turned walls, objects
+    backed onto a wall carry the room's yaw (modulo pi/2, up to their tilt), round objects stay
+    boxed in the world axes, and the grid covers the turned shell."""
+    from nerfrpn_jax.boxes.convention import yaw_from_axis
+
+    turned = scenes[-1]
+    assert turned.room.yaw == TURNED
+    square = np.array([o.furniture.round_footprint for o in turned.objects])
+    on_wall = np.array([o.wall >= 0 for o in turned.objects]) & ~square
+    assert on_wall.sum() >= 2
+    d = (turned.boxes_world[on_wall, 6] - TURNED) / (np.pi / 2)
+    np.testing.assert_allclose(d, np.round(d), atol=0.06 / (np.pi / 2))
+    assert (np.abs(np.sin(2 * turned.boxes_world[square, 6])) < 1e-6).all()
+    off_axis = np.degrees(yaw_from_axis(turned.boxes_world[~square, 6].astype(np.float64)))
+    assert np.median(off_axis) > 25.0, off_axis
+    # the shell: every solid background voxel is within 0.3 m of a face of the turned interior
+    owner = owner_grid(turned)
+    idx = np.argwhere((owner == BACKGROUND) & (turned.alpha > 0.5)) + 0.5
+    world = np.asarray(turned.frame.voxel_to_world_points(idx))
+    assert len(world) > 1000 and not turned.room.inside(world, 0.3, 0.3).any()
+    assert turned.room.inside(world, -0.3, -0.3).all()
+    corners = turned.room.to_world(np.array([[x, y, 0.0] for x in (-1, 1) for y in (-1, 1)])
+                                   * np.r_[0.5 * turned.room.size[:2], 0.0])
+    assert (corners[:, :2] >= turned.frame.bbox_min[:2]).all() and (corners[:, :2] <= turned.frame.bbox_max[:2]).all()
+    assert turned.room.inside(turned.room.light_position)
+    with pytest.raises(ValueError, match="already turned"):
+        turned.room.turned(0.1)
+
+
+def test_room_yaw_specs():
+    from nerfrpn_jax.data.synth.generate import SynthConfig, scene_room_yaw
+
+    assert scene_room_yaw("none", 3) == 0.0
+    assert scene_room_yaw("30", 3) == pytest.approx(np.pi / 6)
+    draws = [scene_room_yaw("uniform", s) for s in range(200)]
+    assert draws == [scene_room_yaw("UNIFORM", s) for s in range(200)]
+    assert -np.pi / 4 <= min(draws) < -0.6 and 0.6 < max(draws) < np.pi / 4
+    for bad in ("sideways", "nan", "inf"):
+        with pytest.raises(ValueError, match="room yaw"):
+            SynthConfig(num_scenes=1, room_yaw=bad)
 
 
 def test_room_options():
