@@ -40,22 +40,14 @@ from pathlib import Path
 import numpy as np
 
 from nerfrpn_jax import files
-from nerfrpn_jax.boxes import yaw_from_axis
 from nerfrpn_jax.data import layout
 from nerfrpn_jax.evaluation import blocked_rotated_iou_3d, evaluate_proposals
 from nerfrpn_jax.evaluation.recall import greedy_match_ious
+from nerfrpn_jax.evaluation.yaw import YAW_TOP_K, best_proposal_yaw, yaw_summary
 
-ROTATED_DEG = 10.0  # a GT box is rotated when its yaw is farther than this from every axis
-ELONGATED = 1.2  # footprint long side / short side from which a box's yaw shows in its shape
-YAW_TOP_K = 100  # the best-IoU proposal for a GT's yaw error is taken among these
 PRECISION_TOP_K = 20
 PRECISION_IOU = 0.25
 PROTOCOL_TOP_K = 2500
-
-
-def axis_distance_deg(theta) -> np.ndarray:
-    """Degrees from the nearest axis direction, in [0, 45]."""
-    return np.degrees(yaw_from_axis(np.asarray(theta, np.float64)))
 
 
 def read_saved(folder: Path) -> list[dict]:
@@ -91,39 +83,9 @@ def precision_top(scenes: list[dict], k: int = PRECISION_TOP_K, iou: float = PRE
 
 
 def yaw_rows(scenes: list[dict], k: int = YAW_TOP_K) -> np.ndarray:
-    """(G, 4) per GT box: yaw error of its best-IoU proposal among the top ``k`` (deg, modulo
-    90; NaN without proposals), that IoU, the GT's distance from the axes (deg) and its
-    footprint's aspect ratio (long / short side)."""
-    rows = []
-    for s in scenes:
-        gt, top = s["gt"], s["boxes"][:k]
-        if not len(gt):
-            continue
-        axis = axis_distance_deg(gt[:, 6])
-        aspect = np.maximum(gt[:, 3], gt[:, 4]) / np.maximum(np.minimum(gt[:, 3], gt[:, 4]), 1e-9)
-        if not len(top):
-            rows.append(np.column_stack([np.full(len(gt), np.nan), np.zeros(len(gt)), axis, aspect]))
-            continue
-        iou = blocked_rotated_iou_3d(top, gt)  # (P, G)
-        best = iou.argmax(axis=0)
-        error = axis_distance_deg(top[best, 6] - gt[:, 6])
-        rows.append(np.column_stack([error, iou[best, np.arange(len(gt))], axis, aspect]))
+    """(G, 4) `best_proposal_yaw` rows of every GT box of the scenes."""
+    rows = [best_proposal_yaw(s["boxes"], s["gt"], k) for s in scenes if len(s["gt"])]
     return np.concatenate(rows) if rows else np.zeros((0, 4))
-
-
-def yaw_summary(rows: np.ndarray) -> dict:
-    out = {}
-    rotated = rows[:, 2] > ROTATED_DEG
-    for name, mask in (("axis_aligned", ~rotated), ("rotated", rotated),
-                       ("rotated_elongated", rotated & (rows[:, 3] >= ELONGATED))):
-        sel = rows[mask]
-        out[name] = {
-            "boxes": int(mask.sum()),
-            "median_yaw_error_deg": float(np.nanmedian(sel[:, 0])) if len(sel) else None,
-            "mean_best_iou": float(sel[:, 1].mean()) if len(sel) else None,
-            "recall_50": float((sel[:, 1] >= 0.5).mean()) if len(sel) else None,
-        }
-    return out
 
 
 def recall_per_category(scenes: list[dict], threshold: float = 0.5, k: int = PROTOCOL_TOP_K) -> dict:
