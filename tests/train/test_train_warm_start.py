@@ -26,7 +26,8 @@ def test_warm_start_takes_the_shipped_variables_and_a_fresh_optimizer():
     tx = optax.adam(1e-3)
     state = _random_state(shipped.config, tx)
     warm, note = warm_start(state, "shipped", tx)
-    assert note.startswith("warm start from ") and "best checkpoint" in note
+    assert note.startswith("warm start from ") and f"checkpoint, step {shipped.step})" in note
+    assert shipped.path in note
     want = shipped.variables
     for got, ref in zip(jax.tree.leaves(warm.params), jax.tree.leaves(want["params"])):
         np.testing.assert_array_equal(np.asarray(got), np.asarray(ref))
