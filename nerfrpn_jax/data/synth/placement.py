@@ -39,7 +39,8 @@ class PlacedObject:
 
     Attributes:
       furniture: the object in its own frame (footprint centred on the origin).
-      position: (2,) world xy (metres) of the object's origin.
+      position: (2,) xy (metres) of the object's origin: room frame in the layout, world once
+        `turned` with its room.
       yaw: radians about +z.
       wall: index of the wall it is backed onto, or -1.
       axes_yaw: yaw (radians) of the world's axes in the frame it is placed in: 0, or minus the

@@ -7,8 +7,9 @@ changes the layout, so the same seed at max-res 64 and 160 is the same room).
 
 ``room_yaw`` turns the finished room about +z before it is gridded: the walls, and with them
 every wall-aligned bed, sofa and wardrobe, then stand at that yaw in the grid, as rooms do in a
-NeRF's arbitrary frame. Round objects are boxed in the world axes, so they collide in those
-during the layout; apart from them the layout does not depend on it (same seed, same room).
+NeRF's arbitrary frame. The layout is drawn in the room frame, but round objects are boxed in
+the world axes and collide in those, so a seed's turned room need not hold the same objects as
+its unturned one.
 """
 
 from __future__ import annotations
