@@ -4,8 +4,9 @@ Room frame (metres, z up): the interior is ``[-Lx/2, Lx/2] x [-Ly/2, Ly/2] x [0,
 the floor at z = 0. The room is laid out in this frame; `Room.turned` then turns it by a yaw
 about +z to stand in the world (the grid's frame) at an angle, as a real room stands in a NeRF's
 arbitrary frame. ``Room.yaw`` is that turn (0: the room frame is the world frame). Walls are
-solid slabs of thickness `WALL_THICKNESS` outside the interior, so the grid (which spans the interior grown by `GRID_MARGIN`) sees them as thin
-solid layers, like the walls of a reconstructed room.
+solid slabs of thickness `WALL_THICKNESS` outside the interior, so the grid (which spans the
+interior grown by `GRID_MARGIN`) sees them as thin solid layers, like the walls of a
+reconstructed room.
 
 Walls are numbered counter-clockwise starting with the south wall (y = -Ly/2): 0 south,
 1 east (x = +Lx/2), 2 north, 3 west. An object standing against wall k with its back to the
