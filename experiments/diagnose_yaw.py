@@ -9,7 +9,9 @@
    corners (0.5, -0.5) and (-0.5, 0.5), and where 2000 steps of gradient descent on the offsets
    (lr 0.01) from each corner end: the yaw error (deg, modulo 90) of the decoded box, with the
    IoU loss alone (offset_weight 0) and with the offset term (offset_weight 1).
-2. The model (default: the shipped one) on the first ``--scenes`` test rooms: its raw offsets at
+2. The model (default: the shipped one) on the first ``--scenes`` test rooms (turned by
+   ``--rotate-deg`` first, boxes exactly, when given): the correlation of its raw offsets with
+   their targets and the median yaw error at the positives; its raw offsets at
    the FCOS positives against their targets, split into axis-aligned and rotated GTs (yaw more
    than 10 deg from the axes): which corner the predictions sit next to, which corner's side the
    targets lie on, the yaw error of the boxes decoded at the positives, and that error by
@@ -28,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from nerfrpn_jax import files
-from nerfrpn_jax.data import batching, layout
+from nerfrpn_jax.data import augment, batching, layout
 from nerfrpn_jax.train.trained_model import load_model
 from nerfrpn_jax.models import detector as dt
 from nerfrpn_jax.models import fcos_head, fcos_targets, losses
@@ -79,21 +81,28 @@ def landscape() -> list[dict]:
     return rows
 
 
-def model_offsets(data_root, split_file, checkpoint, num_scenes) -> dict:
+def model_offsets(data_root, split_file, checkpoint, num_scenes, rotate_deg: float = 0.0) -> dict:
     model = load_model(checkpoint)
     det = model.detector
     apply = jax.jit(lambda v, g: det.apply(v, g, False))
     rows = []
     for name in layout.load_split(split_file)["test"][:num_scenes]:
-        batch = batching.pad_batch([layout.load_scene(data_root, name)])
-        out = apply(model.variables, jnp.asarray(batch.grid))
+        batch = batching.pad_batch([layout.load_scene(data_root, name)], square_xy=True)
+        grid, boxes, box_mask = batch.grid, batch.boxes, batch.box_mask
+        if rotate_deg:
+            # the grid turned exactly (trilinear), its boxes with it; boxes leaving it are dropped
+            g, b = augment.rotate_scale(grid[0], boxes[0], box_mask[0], math.radians(rotate_deg), 1.0)
+            b = np.asarray(b)
+            keep = np.asarray(box_mask[0]) & (b[:, :2] > 0).all(1) & (b[:, :2] < np.asarray(g.shape[:2])).all(1)
+            grid, boxes, box_mask = np.asarray(g)[None], b[None], keep[None]
+        out = apply(model.variables, jnp.asarray(grid))
         shapes, masks = dt._level_geometry(det, out, jnp.asarray(batch.mask))
         locs, strides, ranges = fcos_targets.pyramid_locations(shapes, det.strides, det.config.size_ranges)
         valid = fcos_head.flatten_valid(masks)
-        t = fcos_targets.fcos_targets(locs, strides, ranges, valid, batch.boxes, batch.box_mask)
+        t = fcos_targets.fcos_targets(locs, strides, ranges, valid, boxes, box_mask)
         _, box, _ = fcos_head.flatten_outputs(out)
         pos = np.asarray(t["labels"][0] & valid[0])
-        gt = batch.boxes[0][np.asarray(t["matched"][0])[pos]]
+        gt = np.asarray(boxes[0])[np.asarray(t["matched"][0])[pos]]
         decoded = np.asarray(fcos_head.decode_boxes(box[0][pos], locs[pos], strides[pos]))
         aspect = np.minimum(gt[:, 3], gt[:, 4]) / np.maximum(gt[:, 3], gt[:, 4])
         rows.append(np.column_stack([
@@ -102,7 +111,9 @@ def model_offsets(data_root, split_file, checkpoint, num_scenes) -> dict:
     r = np.concatenate(rows)
     near_a_pred = np.abs(r[:, 1:3] - CORNER_A).sum(1) < np.abs(r[:, 1:3] - CORNER_B).sum(1)
     near_a_tgt = np.abs(r[:, 3:5] - CORNER_A).sum(1) < np.abs(r[:, 3:5] - CORNER_B).sum(1)
-    out = {"checkpoint": checkpoint or "shipped", "scenes": num_scenes}
+    out = {"checkpoint": checkpoint or "shipped", "scenes": num_scenes, "rotate_deg": rotate_deg,
+           "offset_correlation_alpha_beta": [float(np.corrcoef(r[:, 1 + i], r[:, 3 + i])[0, 1]) for i in (0, 1)],
+           "median_yaw_err_deg_at_positives": float(np.median(r[:, 5]))}
     for name, sel in (("axis_aligned", r[:, 0] <= 10), ("rotated", r[:, 0] > 10)):
         x = r[sel]
         out[name] = {
@@ -128,6 +139,8 @@ def main(argv=None) -> int:
     parser.add_argument("--split-file", required=True)
     parser.add_argument("--checkpoint", default=None)
     parser.add_argument("--scenes", type=int, default=12)
+    parser.add_argument("--rotate-deg", type=float, default=0.0,
+                        help="turn every test grid (and its boxes) by this angle first (part 2)")
     parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results",
                                                       "diagnose_yaw.json"))
     args = parser.parse_args(argv)
@@ -137,7 +150,9 @@ def main(argv=None) -> int:
         err = [r[f"descent_from_{c}_weight{w}_yaw_err_deg"] for w in (0, 1) for c in "AB"]
         print(f"{r['w']:>4.0f} x {r['l']:<3.0f} {r['yaw_deg']:>4d} | {err[0]:6.1f} {err[1]:6.1f} | "
               f"{err[2]:6.1f} {err[3]:6.1f}")
-    model = model_offsets(args.data_root, args.split_file, args.checkpoint, args.scenes)
+    model = model_offsets(args.data_root, args.split_file, args.checkpoint, args.scenes, args.rotate_deg)
+    print("offset correlation (alpha, beta):", model["offset_correlation_alpha_beta"],
+          "median yaw error at positives:", model["median_yaw_err_deg_at_positives"])
     for name in ("axis_aligned", "rotated"):
         print(name, model[name])
     files.write_json(args.out, {"landscape": rows, "model": model})
