@@ -176,10 +176,6 @@ def _interior_mask(frame: GridFrame, room: Room) -> np.ndarray:
     axes = [
         frame.bbox_min[a] + (np.arange(frame.resolution[a]) + 0.5) * frame.voxel_size[a] for a in range(3)
     ]
-    if room.yaw == 0.0:
-        lo, hi = room.interior_min, room.interior_max
-        inside = [(ax > lo[a]) & (ax < hi[a]) for a, ax in enumerate(axes)]
-        return inside[0][:, None, None] & inside[1][None, :, None] & inside[2][None, None, :]
     xy = np.stack(np.meshgrid(axes[0], axes[1], [0.5 * room.size[2]], indexing="ij"), axis=-1)[:, :, 0]
     in_xy = room.inside(xy)
     in_z = (axes[2] > 0.0) & (axes[2] < room.size[2])
