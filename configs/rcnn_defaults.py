@@ -5,7 +5,8 @@ Paper supplement / reference notes section 9: RoIs = the RPN's top 2,500 after N
 x1.2, max-pooled to 3^3 from the FPN level the RoI's size selects, optional 2 x (conv 3^3 + ReLU),
 256 sampled RoIs per scene with foreground fraction 0.5 and foreground IoU >= 0.25, lambda = 5;
 at test time score >= 0.5 then NMS 0.1; fine-tuning with AdamW lr 1e-4, weight decay 1e-4.
-Beyond the paper: ``categories`` (K names; ids 1..K, background 0) add a K + 1-way output.
+Beyond the paper: ``categories`` (K names; ids 1..K, background 0) add a K + 1-way output;
+``roi_geometry`` (`nerfrpn_jax.models.rcnn_head.RCNNHead`) is off here.
 """
 
 import ml_collections
@@ -24,6 +25,7 @@ def rcnn_config(categories=()) -> ml_collections.ConfigDict:
         level_mode="size",  # FPN level by RoI size ("all": every level)
         head_convs=2,  # 0 or 2 x (conv 3^3 + ReLU)
         conv_width=256,
+        roi_geometry=False,  # beyond the paper: the RoI's log sizes beside its pooled features
         categories=tuple(categories),  # the fixed vocabulary, ids 1..K
         fg_iou=0.25,
         num_samples=256,

@@ -4,8 +4,10 @@ shipped config's RoI NMS 0.3), with the synthetic rooms' 15 categories:
   nerfrpn data synth --out data/synth --num-scenes 160 --seed 0 --max-res 64 --corrupt nerf
   nerfrpn train --config configs/synth_rcnn_tiny.py --workdir runs/rcnn --config.data.root=data/synth
 
-Starts from the shipped checkpoint (``train.init_from="shipped"``) with the RPN frozen; 300 RoIs
-(the shipped RPN's top-k), 128 sampled per scene, a 2-conv head of width 64. The optimizer is the
+Starts from the shipped checkpoint (``train.init_from="shipped"``: the shipped two-stage model,
+whose second stage was trained from its RPN with this config) with the RPN frozen; 300 RoIs
+(the shipped RPN's top-k), 128 sampled per scene, a 2-conv head of width 64 and (beyond the
+paper) the RoI's log sizes beside its flattened features. The optimizer is the
 paper's AdamW with weight decay 1e-4, but a peak lr of 5e-4 (one-cycle): the CPU run is ~1,000
 steps, not the paper's fine-tuning epochs.
 """
@@ -24,6 +26,7 @@ def get_config():
     c.rcnn.num_rois = 300
     c.rcnn.num_samples = 128
     c.rcnn.conv_width = 64
+    c.rcnn.roi_geometry = True
     c.train.init_from = "shipped"
     c.train.num_steps = 1000
     c.train.checkpoint_every_steps = 50

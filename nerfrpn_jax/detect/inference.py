@@ -34,9 +34,8 @@ head) and step 4 as `two_stage.detections` (object probability >= the score thre
 0.1) on the refined or the unchanged RoIs; the boxes then carry a category name (the
 checkpoint's vocabulary), its probability and their RoI's RPN score.
 
-`ModelMethod.detect_field` samples a NeRF and, for the RPN path, runs 1-5 in ONE compiled
-program (`nerfrpn_jax.pipeline.graph`, stage ``one_graph``); with a second stage it samples in
-one program (stage ``sampling``) and runs the stages on the sampled grid as above.
+`ModelMethod.detect_field` samples a NeRF and runs 1-5 in ONE compiled program
+(`nerfrpn_jax.pipeline.graph`, stage ``one_graph``), on any stage of a two-stage model too.
 """
 
 from __future__ import annotations
@@ -51,8 +50,6 @@ import numpy as np
 from nerfrpn_jax.detect.proposals import Heatmap, Proposals
 from nerfrpn_jax.pipeline.resample import DEFAULT_TOLERANCE, Resampling, plan_resampling, resample_grid
 from nerfrpn_jax.detect.sources import FieldInput, GridInput
-
-STAGES = ("auto", "rpn", "rescore", "refine")
 
 if TYPE_CHECKING:
     from nerfrpn_jax.train.trained_model import LoadedModel
@@ -124,16 +121,15 @@ class ModelMethod:
 
         detector = model.detector
         is_two_stage = isinstance(detector, two_stage.TwoStageDetector)
-        if stage not in STAGES:
-            raise ValueError(f"stage must be one of {', '.join(STAGES)}, found {stage!r}")
-        if stage == "auto":
-            stage = ("refine" if detector.second.refine else "rescore") if is_two_stage else "rpn"
-        if stage != "rpn" and not is_two_stage:
-            raise ValueError(f"--stage {stage} needs a two-stage checkpoint; {model.path} holds an RPN")
+        try:
+            stage = two_stage.resolve_stage(detector, stage)
+        except ValueError as e:
+            raise ValueError(f"{e} ({model.path})") from None
         self.stage = stage
         self.categories = tuple(detector.second.categories) if is_two_stage else ()
+        self._rpn = detector.rpn if is_two_stage else detector
         if stage == "rpn":
-            rpn = detector.rpn if is_two_stage else detector
+            rpn = self._rpn
             self._forward = lambda variables, grid, mask, sizes: rpn.apply(variables, grid, False)
             self._post = lambda outputs, mask, sizes: (proposals_from_outputs(rpn, outputs, mask, sizes),
                                                        level0_objectness(rpn, outputs, mask))
@@ -186,38 +182,44 @@ class ModelMethod:
                                tolerance=self.tolerance, input_scale=self.input_scale)
 
     def detect_field(self, field: FieldInput) -> tuple[GridInput, Proposals]:
-        """Samples the field and detects: the RPN path in ONE compiled program
-        (`nerfrpn_jax.pipeline.graph`; stage ``one_graph``: sampling, resampling, padding,
-        network, post-processing), a second stage on the grid sampled in one program."""
+        """Samples the field and detects in ONE compiled program (`nerfrpn_jax.pipeline.graph`;
+        stage ``one_graph``: sampling, resampling, padding, network, post-processing), on any
+        stage of the model."""
         from nerfrpn_jax.pipeline import graph
 
-        detector = getattr(self.model.detector, "rpn", self.model.detector)  # the RPN of a two-stage model
+        rpn = self._rpn
         plan = self.field_plan(field)
         timings = {}
-        if self.stage != "rpn":
-            grid, timings["sampling"], timings["sampling_compile"] = _run_stage(
-                ("sampling", plan), lambda p: graph.sample_for_detector(p, plan)[0], field.params)
-            item = GridInput(field.name, np.asarray(grid, np.float32), field.frame, "alpha", field.gt_boxes,
-                             field.source)
-            proposals = self.detect(item)
-            proposals.timings = {**timings, **proposals.timings}
-            return item, proposals
-        heat = lambda outputs, mask: level0_objectness(detector, outputs, mask)  # noqa: E731
+        heat = lambda outputs, mask: level0_objectness(rpn, outputs, mask)  # noqa: E731
         out, timings["one_graph"], timings["one_graph_compile"] = _run_stage(
-            ("one_graph", plan, detector.config),
-            lambda p, v: graph.field_to_proposals(p, v, detector, plan, extras=heat), field.params,
+            ("one_graph", plan, self.model.detector.config, getattr(self.model.detector, "second", None),
+             self.stage),
+            lambda p, v: graph.field_to_proposals(p, v, self.model.detector, plan, extras=heat,
+                                                  stage=self.stage), field.params,
             self.model.variables)
         item = GridInput(field.name, np.asarray(out["grid"], np.float32), field.frame, "alpha",
                          field.gt_boxes, field.source)
-        valid = np.asarray(out["valid"])
-        stride = detector.strides[0]
+        keep = np.flatnonzero(np.asarray(out["valid"]))  # by descending score
+        stride = rpn.strides[0]
         heatmap = Heatmap(np.asarray(out["extras"])[0], stride / plan.resampling.scale,
                           f"level-0 objectness (sigmoid of the logit), stride {stride}")
         info = {**self.describe(), "resample_scale": plan.resampling.scale,
                 "resampled_shape": list(plan.resampling.output_shape),
                 "padded_shape": list(plan.padded_shape)}
-        return item, Proposals(np.asarray(out["boxes"])[valid], np.asarray(out["scores"])[valid], field.frame,
-                               self.name, self.score_kind, heatmap, timings, info)
+        return item, Proposals(np.asarray(out["boxes"])[keep], np.asarray(out["scores"])[keep], field.frame,
+                               self.name, self.score_kind, heatmap, timings, info,
+                               **self._stage_extras(out, keep))
+
+    def _stage_extras(self, props: dict, keep) -> dict:
+        """Second-stage fields of the kept boxes (``keep``: indices into one scene's (K,)
+        arrays, in output order): RPN scores, category names and probabilities."""
+        if self.stage == "rpn":
+            return {}
+        extras = {"rpn_scores": np.asarray(props["rpn_scores"])[keep]}
+        if self.categories:
+            extras["categories"] = [self.categories[i - 1] for i in np.asarray(props["categories"])[keep]]
+            extras["category_scores"] = np.asarray(props["category_scores"])[keep]
+        return extras
 
     def _detect_resampled(self, grid, plan: Resampling, frame, timings: dict) -> Proposals:
         padded, mask = _pad(grid, max(self.model.detector.strides), self.model.trained_max_res)
@@ -233,13 +235,7 @@ class ModelMethod:
         boxes = plan.boxes_to_input(np.asarray(props["boxes"][0])[valid])
         scores = np.asarray(props["scores"][0])[valid]
         order = np.argsort(-scores, kind="stable")
-        extras = {}
-        if self.stage != "rpn":
-            extras["rpn_scores"] = np.asarray(props["rpn_scores"][0])[valid][order]
-            if self.categories:
-                ids = np.asarray(props["categories"][0])[valid][order]
-                extras["categories"] = [self.categories[i - 1] for i in ids]
-                extras["category_scores"] = np.asarray(props["category_scores"][0])[valid][order]
+        extras = self._stage_extras(jax.tree.map(lambda a: a[0], props), np.flatnonzero(valid)[order])
         stride = self.model.detector.strides[0]
         heatmap = Heatmap(np.asarray(heat[0]), stride / plan.scale,
                           f"level-0 objectness (sigmoid of the logit), stride {stride}")

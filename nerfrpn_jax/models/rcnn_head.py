@@ -2,7 +2,12 @@
 
 Input: RoI features pooled to ``(..., S, S, S, C)`` (`roi_align`, S = 3), bins along the RoI's
 (w, l, h) axes. Optionally ``num_convs`` (paper: 0 or 2) x (conv 3^3 SAME, ``conv_width``
-channels, + ReLU); then flatten and three linear outputs:
+channels, + ReLU); then flatten. Beyond the paper (off by default), ``roi_geometry`` appends
+the RoI's own size, `roi_geometry_features` of the RoI boxes (..., 7) passed beside the pooled
+features: RoI align samples each RoI on a grid in its own normalised frame, so the pooled
+features alone carry its size only through the FPN level and the context, while object
+categories (bed / nightstand, wardrobe / cabinet) differ mostly in size. Then three linear
+outputs:
 
 * ``logits`` (..., 2): objectness, softmax over (non-object, object);
 * ``deltas`` (..., 7): box refinement in the RoI's frame (`roi_coder`, paper eq. 7);
@@ -19,8 +24,23 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from nerfrpn_jax.boxes.convention import BOX_DIM, H, L, W
 from nerfrpn_jax.models.conv3d import Conv3D
 from nerfrpn_jax.models.roi_coder import NUM_DELTAS
+
+GEOMETRY_FEATURES = 3
+_MIN_SIZE_VOXELS = 0.5  # padded (all-zero) RoI rows stay finite
+
+
+def roi_geometry_features(rois):
+    """Yaw-invariant size features of RoIs: (..., 7) boxes, voxels -> (..., 3) float32
+    ``log`` of (longer horizontal side, shorter horizontal side, height), each side clipped
+    below at 0.5 voxel (so the w / l parameterisation and padded zero rows do not matter)."""
+    rois = jnp.asarray(rois, jnp.float32)
+    if rois.shape[-1] != BOX_DIM:
+        raise ValueError(f"roi_geometry_features: expected boxes (..., {BOX_DIM}), found {tuple(rois.shape)}")
+    w, l, h = (jnp.maximum(rois[..., i], _MIN_SIZE_VOXELS) for i in (W, L, H))
+    return jnp.log(jnp.stack([jnp.maximum(w, l), jnp.minimum(w, l), h], axis=-1))
 
 
 class RCNNHead(nn.Module):
@@ -30,27 +50,38 @@ class RCNNHead(nn.Module):
       num_convs: 3^3 conv + ReLU layers before flattening (paper: optional 2).
       conv_width: their channels (None: the input's C).
       num_categories: K object categories (0: no category output).
+      roi_geometry: append `roi_geometry_features` of the RoIs (then ``rois`` is required).
       lowering, mixed_precision: passed to every `Conv3D`.
     """
 
     num_convs: int = 0
     conv_width: int | None = None
     num_categories: int = 0
+    roi_geometry: bool = False
     lowering: str = "auto"
     mixed_precision: bool = False
 
     @nn.compact
-    def __call__(self, pooled: jax.Array) -> dict:
+    def __call__(self, pooled: jax.Array, rois: jax.Array | None = None) -> dict:
+        """pooled (..., S, S, S, C); rois (..., 7) voxels, the boxes they were pooled from
+        (needed with ``roi_geometry``, else unused) -> dict of (..., D) outputs."""
         if pooled.ndim < 4 or not pooled.shape[-4] == pooled.shape[-3] == pooled.shape[-2]:
             raise ValueError(f"RCNNHead: expected pooled features (..., S, S, S, C), found "
                              f"{tuple(pooled.shape)}")
         lead = pooled.shape[:-4]
+        if self.roi_geometry and (rois is None or tuple(rois.shape) != lead + (BOX_DIM,)):
+            raise ValueError(f"RCNNHead(roi_geometry=True): expected rois {lead + (BOX_DIM,)} beside "
+                             f"pooled features {tuple(pooled.shape)}, found "
+                             f"{None if rois is None else tuple(rois.shape)}")
         x = pooled.reshape((-1,) + pooled.shape[-4:])
         width = self.conv_width or pooled.shape[-1]
         for i in range(self.num_convs):
             x = nn.relu(Conv3D(width, 3, name=f"conv_{i}", lowering=self.lowering,
                                mixed_precision=self.mixed_precision)(x))
         x = x.reshape((x.shape[0], -1))
+        if self.roi_geometry:
+            x = jnp.concatenate([x, roi_geometry_features(rois).reshape((-1, GEOMETRY_FEATURES))
+                                 .astype(x.dtype)], axis=-1)
         zeros = nn.initializers.zeros_init()
         out = {
             "logits": nn.Dense(2, kernel_init=nn.initializers.normal(0.01), bias_init=zeros,

@@ -15,7 +15,8 @@ Per batch (static shapes throughout, units voxels, boxes in the `nerfrpn_jax.box
    (``roi_nms_iou`` 0.3 and ``num_rois`` 2,500 in the paper): (B, N, 7) boxes, (B, N) valid;
 3. `roi_align.multilevel_roi_align` per scene (vmapped), each RoI enlarged by ``enlarge``
    (1.2), max-pooled to ``output_size``^3 (3) bins from the FPN level its size selects;
-4. ``classify``: `RCNNHead` -> objectness logits, RoI-frame deltas, optional K + 1 category
+4. ``classify``: `RCNNHead` on the pooled features (and the RoIs, for its ``roi_geometry``
+   option) -> objectness logits, RoI-frame deltas, optional K + 1 category
    logits (category 0 = background, 1..K = the config's vocabulary in order);
 5. training: `rcnn_targets.rcnn_targets` samples ``num_samples`` (256) RoIs (with the GT boxes
    appended) before step 3 and `rcnn_losses.rcnn_loss` scores them; prediction:
@@ -58,6 +59,9 @@ from nerfrpn_jax.models.rcnn_head import RCNNHead
 
 PAPER_NUM_ROIS = 2500
 PAPER_ROI_NMS_IOU = 0.3
+# Inference paths: "rpn" the RPN alone; "rescore" the RoIs scored by the second stage;
+# "refine" the RoIs refined by its deltas too; "auto" (`resolve_stage`).
+STAGES = ("auto", "rpn", "rescore", "refine")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -66,7 +70,8 @@ class SecondStageConfig:
 
     RoIs: ``num_rois`` proposals after NMS at ``roi_nms_iou``. RoI align: ``output_size``,
     ``sampling_ratio``, ``pool``, ``enlarge``, ``level_mode`` (`roi_align`). Head:
-    ``head_convs``, ``conv_width``, ``categories`` (the K names of category ids 1..K; empty:
+    ``head_convs``, ``conv_width``, ``roi_geometry`` (`rcnn_head.RCNNHead`; False: the
+    paper's head), ``categories`` (the K names of category ids 1..K; empty:
     no category output). Targets: ``fg_iou``, ``num_samples``, ``positive_fraction``. Loss:
     ``box_weight`` (lambda), ``category_weight``. Test time: ``score_threshold``, ``nms_iou``,
     ``max_detections`` (None: ``num_rois``), ``refine`` (False: re-score the RoIs only).
@@ -82,6 +87,7 @@ class SecondStageConfig:
     level_mode: str = "size"
     head_convs: int = 0
     conv_width: int | None = None
+    roi_geometry: bool = False
     categories: tuple = ()
     fg_iou: float = rcnn_targets.PAPER_FG_IOU
     num_samples: int = 256
@@ -145,7 +151,7 @@ class TwoStageDetector(nn.Module):
                                            num_scales=c.fcos_num_scales, **conv)
         s = self.second
         self.rcnn = RCNNHead(num_convs=s.head_convs, conv_width=s.conv_width,
-                             num_categories=s.num_categories, **conv)
+                             roi_geometry=s.roi_geometry, num_categories=s.num_categories, **conv)
 
     @property
     def rpn(self) -> Detector:
@@ -168,16 +174,16 @@ class TwoStageDetector(nn.Module):
         features = self.features(grid, train)
         return features, self.head(features)
 
-    def classify(self, pooled):
-        """`RCNNHead` outputs of pooled RoI features (..., S, S, S, C)."""
-        return self.rcnn(pooled)
+    def classify(self, pooled, rois):
+        """`RCNNHead` outputs of pooled RoI features (..., S, S, S, C) and their RoIs (..., 7)."""
+        return self.rcnn(pooled, rois)
 
     def __call__(self, grid, train: bool = False):
         features, outputs = self.forward(grid, train)
         if self.is_initializing():
             s = self.second.output_size
             width = features[0].shape[-1] * (len(features) if self.second.level_mode == "all" else 1)
-            self.classify(jnp.zeros((1, s, s, s, width), features[0].dtype))
+            self.classify(jnp.zeros((1, s, s, s, width), features[0].dtype), jnp.ones((1, 7), jnp.float32))
         return outputs
 
 
@@ -250,7 +256,7 @@ def loss_fn(model: TwoStageDetector, params, state, batch, key, *, train: bool =
         batch.get("labels") if s.num_categories else None, fg_iou=s.fg_iou,
         num_samples=s.num_samples, positive_fraction=s.positive_fraction)
     pooled = pool_rois(model, features, targets["rois"], sizes)
-    head_out = model.apply(variables, pooled, method=TwoStageDetector.classify)
+    head_out = model.apply(variables, pooled, targets["rois"], method=TwoStageDetector.classify)
     rcnn_total, rcnn_parts = rcnn_losses.rcnn_loss(head_out, targets, box_weight=s.box_weight,
                                                    category_weight=s.category_weight)
     total = rcnn_total + s.rpn_loss_weight * rpn_total
@@ -268,7 +274,7 @@ def stage_outputs(model: TwoStageDetector, variables, batch):
     features, outputs = model.apply(variables, batch["grid"], False, method=TwoStageDetector.forward)
     rois = proposals_from_outputs(model.roi_source, outputs, batch["mask"], batch["sizes"])
     pooled = pool_rois(model, features, rois["boxes"], batch["sizes"])
-    head = model.apply(variables, pooled, method=TwoStageDetector.classify)
+    head = model.apply(variables, pooled, rois["boxes"], method=TwoStageDetector.classify)
     return {"rois": rois["boxes"], "roi_scores": rois["scores"], "roi_valid": rois["valid"], "head": head,
             "rpn_outputs": outputs}
 
@@ -289,7 +295,44 @@ def predict(model: TwoStageDetector, variables, batch):
     """Final detections of a batch (inference mode): ``boxes`` (B, K, 7) voxels, ``scores``
     (B, K) object probabilities, ``valid`` (B, K), with categories ``categories`` (B, K) in
     1..K and ``category_scores``; also the RoIs' RPN scores of the kept boxes (``rpn_scores``)."""
-    stage = stage_outputs(model, variables, batch)
-    out = dict(detections(model, stage))
-    out["rpn_scores"] = jnp.take_along_axis(stage["roi_scores"], out["roi_indices"], axis=1)
-    return out
+    return network_detections(model, variables, batch["grid"], batch["mask"], batch["sizes"])[0]
+
+
+def resolve_stage(detector, stage: str = "auto") -> str:
+    """The inference path of ``detector`` (a `Detector` or `TwoStageDetector`) for ``stage``
+    in `STAGES`: "auto" is "rpn" for an RPN and, for a two-stage model, "refine" when its
+    config refines, else "rescore".
+
+    Raises:
+      ValueError: an unknown stage, or a second-stage path asked of an RPN."""
+    if stage not in STAGES:
+        raise ValueError(f"stage must be one of {', '.join(STAGES)}, found {stage!r}")
+    is_two_stage = isinstance(detector, TwoStageDetector)
+    if stage == "auto":
+        return ("refine" if detector.second.refine else "rescore") if is_two_stage else "rpn"
+    if stage != "rpn" and not is_two_stage:
+        raise ValueError(f"stage {stage!r} needs a two-stage model; this one is an RPN")
+    return stage
+
+
+def network_detections(detector, variables, grid, mask, sizes, stage: str = "auto"):
+    """Boxes of a padded batch by ``stage`` (`resolve_stage`), inference mode, traceable.
+
+    Args:
+      detector: `Detector` or `TwoStageDetector`. variables: its variables.
+      grid: (B, W, L, H, C) padded input. mask: (B, W, L, H) bool real voxels.
+      sizes: (B, 3) unpadded extent, voxels.
+
+    Returns:
+      (detections, rpn_outputs): the RPN path's `proposals_from_outputs` dict (``boxes``
+      (B, K, 7) voxels, ``scores``, ``valid``, ``levels``), or the second stage's `detections`
+      plus ``rpn_scores`` (the RoI's RPN score per box); and the RPN head's raw outputs."""
+    stage = resolve_stage(detector, stage)
+    if stage == "rpn":
+        rpn = detector.rpn if isinstance(detector, TwoStageDetector) else detector
+        outputs = rpn.apply(variables, grid, False)
+        return proposals_from_outputs(rpn, outputs, mask, sizes), outputs
+    stage_out = stage_outputs(detector, variables, {"grid": grid, "mask": mask, "sizes": sizes})
+    dets = dict(detections(detector, stage_out, refine=stage == "refine"))
+    dets["rpn_scores"] = jnp.take_along_axis(stage_out["roi_scores"], dets["roi_indices"], axis=1)
+    return dets, stage_out["rpn_outputs"]

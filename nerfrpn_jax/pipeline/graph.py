@@ -14,7 +14,9 @@
    `nerfrpn_jax.detect.inference`, step 2);
 5. backbone, FPN and head (``Detector.apply``, inference mode);
 6. decoding, top-k per level, rotated NMS and the ``post_nms_top_k`` best
-   (`nerfrpn_jax.models.detector.proposals_from_outputs`);
+   (`nerfrpn_jax.models.detector.proposals_from_outputs`); for a two-stage model at a
+   second-stage ``stage`` (`nerfrpn_jax.models.two_stage.network_detections`) its RoIs, RoI
+   align, the second-stage head and its post-processing instead;
 7. boxes mapped back to voxels of ``plan.grid`` (centres and sizes over the resampling
    factor, theta unchanged).
 
@@ -39,7 +41,8 @@ import numpy as np
 
 from nerfrpn_jax.boxes import GridFrame
 from nerfrpn_jax.data.batching import padded_shape
-from nerfrpn_jax.models.detector import Detector, proposals_from_outputs
+from nerfrpn_jax.models import two_stage
+from nerfrpn_jax.models.detector import Detector
 from nerfrpn_jax.nerf import field as field_lib
 from nerfrpn_jax.nerf import sampler
 from nerfrpn_jax.pipeline.resample import DEFAULT_TOLERANCE, Resampling, plan_resampling, resample_grid
@@ -117,28 +120,32 @@ def sample_for_detector(field_params, plan: SamplingPlan, alpha_offset=None):
 
 
 def field_to_proposals(field_params, variables, detector: Detector, plan: SamplingPlan, *,
-                       top_k: int | None = None, extras: Callable | None = None, alpha_offset=None) -> dict:
+                       top_k: int | None = None, extras: Callable | None = None, alpha_offset=None,
+                       stage: str = "auto") -> dict:
     """Field parameters -> proposals (module doc), pure and traceable.
 
     Args:
       field_params: the field's parameter pytree (`nerfrpn_jax.nerf.field`).
       variables: the detector's variables ({"params": ..., **state}).
-      detector: the module (static).
+      detector: the module (static): a `Detector` or a `two_stage.TwoStageDetector`.
       plan: static `SamplingPlan`.
       top_k: keep the first k of the ``post_nms_top_k`` slots (static; None: all).
       extras: optional ``fn(outputs, mask) -> pytree`` of the head's raw outputs and the
         padded mask, evaluated in the same graph (e.g. an objectness heatmap).
       alpha_offset: optional (W, L, H) added to the sampled alpha (`sample_for_detector`).
+      stage: static inference path of a two-stage model (`two_stage.resolve_stage`).
 
     Returns:
       dict: ``boxes`` (K, 7) voxels of ``plan.grid``, ``scores`` (K,) by descending score
-      (0 in invalid slots), ``valid`` (K,) bool, ``levels`` (K,) int32, ``grid`` the sampled
-      (W, L, H, 4) grid, and ``extras`` when asked for.
+      (0 in invalid slots), ``valid`` (K,) bool, ``grid`` the sampled (W, L, H, 4) grid,
+      ``extras`` when asked for, and the path's own fields: ``levels`` (K,) int32 for the RPN;
+      ``roi_indices``, ``rpn_scores`` and, with categories, ``categories`` (K,) int32 1..K
+      and ``category_scores`` for a second stage.
     """
     grid, padded, mask = sample_for_detector(field_params, plan, alpha_offset)
-    outputs = detector.apply(variables, padded, False)
     sizes = jnp.asarray(plan.resampling.valid_size, jnp.float32)[None]
-    props = jax.tree.map(lambda a: a[0], proposals_from_outputs(detector, outputs, mask, sizes))
+    dets, outputs = two_stage.network_detections(detector, variables, padded, mask, sizes, stage)
+    props = jax.tree.map(lambda a: a[0], dets)
     k = props["scores"].shape[0] if top_k is None else min(int(top_k), props["scores"].shape[0])
     props = jax.tree.map(lambda a: a[:k], props)
     boxes = jnp.where(props["valid"][:, None], plan.resampling.boxes_to_input(props["boxes"]), 0.0)
@@ -152,15 +159,16 @@ _COMPILED: dict = {}
 
 
 def compile_proposals(detector: Detector, plan: SamplingPlan, *, top_k: int | None = None,
-                      extras: Callable | None = None, key=None):
+                      extras: Callable | None = None, key=None, stage: str = "auto"):
     """``jax.jit`` of `field_to_proposals` with the static parts bound:
-    ``fn(field_params, variables) -> dict``. Cached per (detector config, plan, top_k, key),
-    so a second field of the same plan compiles nothing; ``key`` names ``extras`` (callables
-    are not compared)."""
-    cache_key = (detector.config, plan, top_k, key if extras is not None else None)
+    ``fn(field_params, variables) -> dict``. Cached per (detector configs, plan, top_k, key,
+    stage), so a second field of the same plan compiles nothing; ``key`` names ``extras``
+    (callables are not compared)."""
+    cache_key = (detector.config, getattr(detector, "second", None), plan, top_k,
+                 key if extras is not None else None, stage)
     if cache_key not in _COMPILED:
         _COMPILED[cache_key] = jax.jit(
-            lambda p, v: field_to_proposals(p, v, detector, plan, top_k=top_k, extras=extras))
+            lambda p, v: field_to_proposals(p, v, detector, plan, top_k=top_k, extras=extras, stage=stage))
     return _COMPILED[cache_key]
 
 

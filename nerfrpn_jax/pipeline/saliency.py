@@ -34,8 +34,8 @@ _COMPILED: dict = {}
 
 def _value_and_gradient(detector, plan: graph.SamplingPlan, top: int):
     """jit of (field_params, variables, alpha_offset) -> ((score sum, proposals), d/d offset),
-    one executable per (detector config, plan, top)."""
-    key = (detector.config, plan, top)
+    one executable per (detector configs, plan, top); a two-stage model's default stage."""
+    key = (detector.config, getattr(detector, "second", None), plan, top)
     if key not in _COMPILED:
         def objective(offset, field_params, variables):
             props = graph.field_to_proposals(field_params, variables, detector, plan, top_k=top,

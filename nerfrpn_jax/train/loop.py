@@ -306,7 +306,9 @@ def warm_start(state: TrainState, source: str, tx) -> tuple[TrainState, str]:
     checkpoint ``source`` (a workdir, a checkpoints/{best,latest}/<step> folder, or "shipped")
     and a fresh optimizer state (step, key and schedule start from scratch), and a note naming
     the checkpoint for the log. A two-stage model may start from an RPN checkpoint: its
-    second-stage parameters (``params["rcnn"]``), absent there, keep their initialisation.
+    second-stage parameters (``params["rcnn"]``), absent there, keep their initialisation; an
+    RPN may start from a two-stage checkpoint (the shipped model is one): it takes the RPN's
+    variables and leaves the second stage's.
 
     Raises:
       TrainSetupError: the checkpoint's variables do not match the configured model (the first
@@ -318,6 +320,9 @@ def warm_start(state: TrainState, source: str, tx) -> tuple[TrainState, str]:
     loaded = load_model(None if source == "shipped" else source)
     params = loaded.variables["params"]
     model_state = {k: v for k, v in loaded.variables.items() if k != "params"}
+    rpn_of_two_stage = "rcnn" in params and "rcnn" not in state.params
+    if rpn_of_two_stage:
+        params = {k: v for k, v in params.items() if k != "rcnn"}
     for name, new, old in (("params", params, state.params), ("model_state", model_state, state.model_state)):
         got = jax.tree_util.tree_flatten_with_path(new)[0]
         want = jax.tree_util.tree_flatten_with_path(old)[0]
@@ -342,7 +347,8 @@ def warm_start(state: TrainState, source: str, tx) -> tuple[TrainState, str]:
     params = jax.tree.map(np.asarray, params)
     state = state.replace(params=params, model_state=jax.tree.map(np.asarray, model_state),
                           opt_state=tx.init(params))
-    return state, f"warm start from {loaded.path} ({loaded.kind} checkpoint, step {loaded.step})"
+    return state, (f"warm start from {loaded.path} ({loaded.kind} checkpoint, step {loaded.step}"
+                   f"{'; its RPN only' if rpn_of_two_stage else ''})")
 
 
 class _Run:

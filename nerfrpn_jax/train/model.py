@@ -147,6 +147,8 @@ def _two_stage_trainable(config) -> TrainableModel:
     c, s = config.model, model.second
     description = (f"two-stage {c.head} RPN on {c.backbone} (FPN {c.fpn_channels}, strides "
                    f"{model.strides}) + RCNN head ({s.num_rois} RoIs at NMS {s.roi_nms_iou}, "
-                   f"{s.output_size}^3 {s.pool} pool, {s.head_convs} convs, {s.num_categories} "
+                   f"{s.output_size}^3 {s.pool} pool, {s.head_convs} convs, "
+                   f"{'RoI sizes, ' if s.roi_geometry else ''}"
+                   f"{s.num_categories} "
                    f"categories, RPN {'frozen' if s.freeze_rpn else 'fine-tuned'})")
     return TrainableModel(init=init, loss=loss, predict=predict, description=description)

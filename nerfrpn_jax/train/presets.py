@@ -83,7 +83,9 @@ SCHEMA = {
 
 
 # The optional second stage (``config.rcnn``, configs/rcnn_*.py): when present and enabled it
-# must hold these keys (`nerfrpn_jax.models.two_stage.SecondStageConfig` fields + ``enabled``).
+# must hold these keys (`nerfrpn_jax.models.two_stage.SecondStageConfig` fields + ``enabled``);
+# ``roi_geometry`` is optional (its default is the paper's head, and run configs written
+# before it existed keep loading).
 RCNN_SCHEMA = ("enabled", "num_rois", "roi_nms_iou", "output_size", "sampling_ratio", "pool", "enlarge",
                "level_mode", "head_convs", "conv_width", "categories", "fg_iou", "num_samples",
                "positive_fraction", "box_weight", "category_weight", "score_threshold", "nms_iou",

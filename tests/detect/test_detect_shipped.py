@@ -1,14 +1,18 @@
 """The shipped model (nerfrpn_jax/assets/shipped/) loads and finds the objects of procedural
 rooms it has not seen: oracle grids with NeRF-like corruption, and clean rooms standing turned
-in the grid (`--room-yaw uniform`), whose rotated boxes test its yaw."""
+in the grid (`--room-yaw uniform`), whose rotated boxes test its yaw. It is two-stage: the RPN
+alone (``stage="rpn"``) and the default path (its second stage refining, scoring and naming
+the RPN's boxes) are both checked."""
 
 import numpy as np
+import pytest
 
+from nerfrpn_jax.data.synth import CATEGORIES
 from nerfrpn_jax.data.synth.generate import scene_room_yaw
 from nerfrpn_jax.data.synth.scene import generate_scene
 from nerfrpn_jax.detect import inference
 from nerfrpn_jax.detect.sources import GridInput
-from nerfrpn_jax.evaluation import evaluate_proposals
+from nerfrpn_jax.evaluation import blocked_rotated_iou_3d, evaluate_proposals
 from nerfrpn_jax.evaluation.yaw import best_proposal_yaw, yaw_summary
 from nerfrpn_jax.train.trained_model import load_model
 
@@ -24,13 +28,14 @@ def _rooms():
         yield generate_scene(seed, 64, name=f"turned_{seed}", room_yaw=scene_room_yaw("uniform", seed))
 
 
-def test_shipped_model_loads_and_detects_unseen_rooms():
-    model = load_model()
-    assert model.shipped and model.trained_max_res == 64
-    assert model.detector.config.head == "fcos" and model.detector.config.nms_iou == 0.3
-    method = inference.ModelMethod(model)
-    preds, scores, gts, yaw_rows = [], [], [], []
-    for scene in _rooms():
+@pytest.fixture(scope="module")
+def shipped():
+    return load_model()
+
+
+def _run(method, rooms):
+    preds, scores, gts, yaw_rows, named = [], [], [], [], []
+    for scene in rooms:
         item = GridInput(scene.name, scene.rgbsigma, scene.frame, "alpha", scene.boxes_voxel)
         props = method.detect(item)
         assert np.all(np.diff(props.scores) <= 0) and np.isfinite(props.boxes).all()
@@ -38,9 +43,16 @@ def test_shipped_model_loads_and_detects_unseen_rooms():
         scores.append(props.scores)
         gts.append(scene.boxes_voxel)
         yaw_rows.append(best_proposal_yaw(props.boxes, scene.boxes_voxel))
+        named.append((props, scene))
     metrics = evaluate_proposals(preds, scores, gts, top_ks=(300,), iou_thresholds=(0.25, 0.5))
-    rotated = yaw_summary(np.concatenate(yaw_rows))["rotated"]
-    # On these five rooms (64 boxes, 22 of them more than 10 deg off the axes) the shipped model
+    return metrics, yaw_summary(np.concatenate(yaw_rows))["rotated"], named
+
+
+def test_shipped_rpn_detects_unseen_rooms(shipped):
+    assert shipped.shipped and shipped.trained_max_res == 64
+    assert shipped.detector.config.head == "fcos" and shipped.detector.config.nms_iou == 0.3
+    metrics, rotated, _ = _run(inference.ModelMethod(shipped, stage="rpn"), _rooms())
+    # On these five rooms (64 boxes, 22 of them more than 10 deg off the axes) the shipped RPN
     # gives recall@0.25 0.906 (58 / 64), AP@0.25 0.793, recall@0.5 0.609 (39 / 64), AP@0.5
     # 0.529, and on the rotated boxes a median yaw error of 6.4 deg with recall@0.5 0.364
     # (8 / 22) (CPU; the previous model: 0.891 / 0.778 / 0.609 / 0.467, 20.1 deg, 0.273).
@@ -53,3 +65,28 @@ def test_shipped_model_loads_and_detects_unseen_rooms():
     assert rotated["boxes"] == 22, rotated
     assert rotated["median_yaw_error_deg"] <= 10.0, rotated
     assert rotated["recall_50"] >= 0.3, rotated
+
+
+def test_shipped_second_stage_refines_and_names_the_objects(shipped):
+    method = inference.ModelMethod(shipped)
+    assert method.stage == "refine" and method.categories == tuple(CATEGORIES)
+    metrics, rotated, named = _run(method, _rooms())
+    correct = matched = 0
+    for props, scene in named:
+        assert len(props.categories) == len(props) and set(props.categories) <= set(CATEGORIES)
+        iou = blocked_rotated_iou_3d(props.boxes, scene.boxes_voxel)
+        for j, gt_category in enumerate(scene.categories):
+            hits = np.flatnonzero(iou[:, j] > 0.25)
+            if len(hits):  # the best-scored detection on this GT box
+                matched += 1
+                correct += props.categories[hits[0]] == gt_category
+    # On the same five rooms the refined boxes give recall@0.25 0.828 (53 / 64), AP@0.25 0.809,
+    # recall@0.5 0.609, AP@0.5 0.570 (the RPN alone: 0.529), and the best-scored detection on
+    # each found GT box names its category right 48 times in 53 (CPU). Margins of a few boxes;
+    # a second stage that does not refine or rank (AP@0.5 at the RPN's) or names at random
+    # (1 in 15) fails.
+    assert metrics["recall_25"] >= 0.78, metrics
+    assert metrics["ap_25"] >= 0.75, metrics
+    assert metrics["ap_50"] >= 0.545, metrics
+    assert correct / matched >= 0.8, (correct, matched)
+    assert rotated["median_yaw_error_deg"] <= 10.0, rotated

@@ -126,3 +126,31 @@ def test_features_to_loss_gradients():
     # gradient): x cells 3 and 4 get none.
     assert float(jnp.max(jnp.abs(g_feats[0][3:5]))) == 0.0
     assert float(jnp.max(jnp.abs(g_feats[0][5:]))) > 0.0
+
+
+def test_roi_geometry_features_and_head_options():
+    rois = np.array([[1.0, 2.0, 3.0, 2.0, 8.0, 4.0, 0.3],  # w < l
+                     [9.0, 9.0, 9.0, 8.0, 2.0, 4.0, -1.2],  # the same size, w / l swapped, elsewhere
+                     [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]], np.float32)  # a padded row
+    g = np.asarray(rh.roi_geometry_features(rois))
+    np.testing.assert_allclose(g[0], np.log([8.0, 2.0, 4.0]), rtol=1e-6)
+    np.testing.assert_array_equal(g[0], g[1])
+    np.testing.assert_allclose(g[2], np.log([0.5, 0.5, 0.5]), rtol=1e-6)
+    with pytest.raises(ValueError, match=r"\(\.\.\., 7\)"):
+        rh.roi_geometry_features(np.ones((2, 6)))
+
+    x = jnp.ones((2, 5, 3, 3, 3, 4))
+    boxes = jnp.broadcast_to(jnp.asarray(rois[0]), (2, 5, 7))
+    head = rh.RCNNHead(num_categories=3, roi_geometry=True)
+    params = head.init(jax.random.PRNGKey(0), x, boxes)
+    # flatten 108 + 3 sizes -> 2, 7 and 4 outputs, with biases.
+    assert _count(params) == 112 * (2 + 7 + 4)
+    out = head.apply(params, x, boxes)
+    assert out["category_logits"].shape == (2, 5, 4)
+    bigger = boxes.at[..., 3:6].multiply(2.0)
+    moved = boxes.at[..., :3].add(5.0).at[..., 6].add(1.0)
+    assert not np.allclose(head.apply(params, x, bigger)["category_logits"], out["category_logits"])
+    np.testing.assert_allclose(head.apply(params, x, moved)["category_logits"], out["category_logits"],
+                               rtol=1e-6)  # size only: position and yaw do not enter
+    with pytest.raises(ValueError, match=r"expected rois \(2, 5, 7\)"):
+        head.apply(params, x)

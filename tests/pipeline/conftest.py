@@ -3,7 +3,8 @@
 The field is a 2-level hash grid with 8-wide MLPs whose table entries are spread to
 [-1, 1] (instead of instant-ngp's 1e-4) so the density varies over the grid; the detector
 is the CPU config shrunk further (16 FPN channels, one head conv, 32^3 training cube) with
-random variables (`nerfrpn_jax.testing.random_model`).
+random variables (`nerfrpn_jax.testing.random_model`); a two-stage variant adds a tiny
+second stage (configs/synth_rcnn_tiny.py shrunk the same way, two categories).
 """
 
 import jax
@@ -33,6 +34,24 @@ def tiny_detector_config(max_res: int = TRAINED_MAX_RES):
     c.postprocess.post_nms_top_k = 16
     c.postprocess.nms_iou = 0.3
     c.data.max_res = max_res
+    return c
+
+
+def tiny_two_stage_config(max_res: int = TRAINED_MAX_RES):
+    from pathlib import Path
+
+    from nerfrpn_jax.train.cli import resolve_config
+
+    c = resolve_config(str(Path(__file__).resolve().parents[2] / "configs" / "synth_rcnn_tiny.py"), [])
+    c.unlock()
+    base = tiny_detector_config(max_res)
+    c.model, c.postprocess, c.data.max_res = base.model, base.postprocess, max_res
+    c.rcnn.num_rois = 16
+    c.rcnn.conv_width = 8
+    c.rcnn.head_convs = 1
+    c.rcnn.categories = ("bed", "chair")
+    c.rcnn.score_threshold = 0.0  # random objectness: keep every box
+    c.rcnn.nms_iou = 0.9
     return c
 
 
@@ -72,3 +91,10 @@ def directions():
 
 def as_float64(tree):
     return jax.tree.map(lambda a: np.asarray(a, np.float64), tree)
+
+
+@pytest.fixture(scope="session")
+def two_stage_model():
+    from nerfrpn_jax.testing import random_model
+
+    return random_model(tiny_two_stage_config(), seed=4)

@@ -4,6 +4,7 @@ import contextlib
 
 import jax
 import numpy as np
+import pytest
 
 from nerfrpn_jax.detect import inference, sources
 from nerfrpn_jax.detect.sources import FieldInput
@@ -54,3 +55,27 @@ def test_one_call_compiles_one_executable_and_matches_the_staged_path(field, mod
     np.testing.assert_allclose(item.grid, staged_item.grid, rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(one.heatmap.values, staged.heatmap.values, rtol=1e-5, atol=1e-6)
     assert one.heatmap.cell_voxels == staged.heatmap.cell_voxels
+
+
+def test_a_two_stage_model_runs_in_one_graph_too(field, model, two_stage_model, sampling_grid, directions):
+    """With a second stage the default path (refine) is still one executable, and its boxes,
+    scores, categories and RPN scores are the staged path's; ``stage="rpn"`` gives the RPN's."""
+    params, field_config = field
+    field_input = FieldInput("tiny", params, field_config, sampling_grid, np.asarray(directions))
+    method = inference.ModelMethod(two_stage_model)
+    assert method.stage == "refine"
+    with count_compiles() as compiles:
+        _, one = method.detect_field(field_input)
+    assert len(compiles) == 1 and set(one.timings) == {"one_graph", "one_graph_compile"}
+    staged = method.detect(sources.sample_field(field_input))
+    assert len(one) == len(staged) > 0
+    np.testing.assert_allclose(one.scores, staged.scores, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(one.boxes, staged.boxes, rtol=1e-4, atol=1e-4)
+    assert one.categories == staged.categories and set(one.categories) <= {"bed", "chair"}
+    np.testing.assert_allclose(one.rpn_scores, staged.rpn_scores, rtol=1e-5, atol=1e-6)
+    _, rpn = inference.ModelMethod(two_stage_model, stage="rpn").detect_field(field_input)
+    assert rpn.categories is None and rpn.rpn_scores is None and len(rpn) > 0
+    with pytest.raises(ValueError, match=r"stage 'refine' needs a two-stage model"):
+        inference.ModelMethod(model, stage="refine")  # an RPN
+    with pytest.raises(ValueError, match=r"stage must be one of auto, rpn, rescore, refine"):
+        inference.ModelMethod(two_stage_model, stage="both")

@@ -105,6 +105,26 @@ def test_warm_start_from_an_rpn_keeps_the_second_stage_initialisation(setup, mon
         loop_lib.warm_start(state, "some/run", tx)
 
 
+def test_an_rpn_warm_starts_from_a_two_stage_checkpoint(setup, monkeypatch):
+    """The reverse direction (an RPN config with ``init_from="shipped"`` when the shipped model
+    is two-stage): the RPN's variables are taken, the second stage's left."""
+    _, _, _, params, model_state = setup
+    two_stage = type("Loaded", (), {})()
+    two_stage.variables = {"params": params, **model_state}
+    two_stage.path, two_stage.kind, two_stage.step = "two_stage_ckpt", "latest", 9
+    monkeypatch.setattr("nerfrpn_jax.train.trained_model.load_model", lambda source: two_stage)
+    tx = optax.adam(1e-3)
+    rpn_params = {k: jax.tree.map(lambda x: x + 1.0, v) for k, v in params.items() if k != "rcnn"}
+    state = TrainState(step=jnp.zeros((), jnp.int32), params=rpn_params, model_state=model_state,
+                       opt_state=tx.init(rpn_params), rng=jax.random.PRNGKey(0))
+    warm, note = loop_lib.warm_start(state, "shipped", tx)
+    assert "two_stage_ckpt" in note and "its RPN only" in note
+    assert set(warm.params) == {"features", "head"}
+    for key in ("features", "head"):
+        for a, b in zip(jax.tree.leaves(warm.params[key]), jax.tree.leaves(params[key])):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 def test_check_config_names_missing_rcnn_keys(setup):
     config = setup[0].copy_and_resolve_references()
     presets.check_config(config)
