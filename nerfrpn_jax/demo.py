@@ -158,8 +158,9 @@ def run(args: argparse.Namespace) -> int:
     render_config = nerf_fit_config.DEFAULT_RENDER
     if config.nerf_samples_per_ray:
         render_config = dataclasses.replace(render_config, n_samples=config.nerf_samples_per_ray)
-    nerf_metrics = nerf_fit.fit(str(data_dir / "nerf" / SCENE), str(run_dir), train_config,
-                                  render_config=render_config, progress=progress)
+    with files.staged_dir(run_dir, overwrite=True) as staging:  # a rerun replaces the last run whole
+        nerf_metrics = nerf_fit.fit(str(data_dir / "nerf" / SCENE), str(staging), train_config,
+                                    render_config=render_config, progress=progress)
     print(f"      held-out PSNR {nerf_metrics['psnr_test']:.2f} dB ({nerf_metrics['eval_split']} views), "
           f"{nerf_metrics['rays_per_second']:.0f} rays/s")
     stages.end(psnr_test=nerf_metrics["psnr_test"], rays_per_second=nerf_metrics["rays_per_second"])

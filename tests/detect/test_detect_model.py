@@ -205,6 +205,10 @@ def test_demo_quick_runs_end_to_end_with_a_checkpoint(checkpoint, tmp_path, caps
     for folder in ("threshold_oracle", "model_nerf"):
         for name in ("proposals.json", "proposals.npz", "topdown.png", "heatmap.png"):
             assert (out / folder / name).is_file(), (folder, name)
+    # `make demo` twice: the second run replaces the first (the NeRF run folder included)
+    assert demo.main(["--out", str(out), "--quick", "--quiet", "--checkpoint", str(workdir)]) == 0
+    assert "[5/5] summary" in capsys.readouterr().out
+    assert json.loads((out / "demo_summary.json").read_text())["what_ran"] == summary["what_ran"]
 
 
 def test_inputs_are_padded_to_at_least_the_trained_cube():
