@@ -139,8 +139,7 @@ class ModelMethod:
 
             def post(stage_out, mask, sizes):
                 del sizes
-                dets = dict(two_stage.detections(detector, stage_out, refine=self.stage == "refine"))
-                dets["rpn_scores"] = jnp.take_along_axis(stage_out["roi_scores"], dets["roi_indices"], axis=1)
+                dets = two_stage.detections(detector, stage_out, refine=self.stage == "refine")
                 return dets, level0_objectness(detector.rpn, stage_out["rpn_outputs"], mask)
 
             self._forward, self._post = forward, post

@@ -282,13 +282,16 @@ def stage_outputs(model: TwoStageDetector, variables, batch):
 def detections(model: TwoStageDetector, stage: dict, *, refine: bool | None = None,
                score_threshold: float | None = None):
     """Final boxes from `stage_outputs` (`rcnn_postprocess.rcnn_detections` with the config's
-    test-time settings; ``refine`` / ``score_threshold`` override them)."""
+    test-time settings; ``refine`` / ``score_threshold`` override them), plus ``rpn_scores``
+    (B, K): the RPN score of each kept box's RoI."""
     s = model.second
-    return rcnn_postprocess.rcnn_detections(
+    dets = dict(rcnn_postprocess.rcnn_detections(
         stage["rois"], stage["roi_valid"], stage["head"],
         score_threshold=s.score_threshold if score_threshold is None else score_threshold,
         nms_iou=s.nms_iou, max_output=s.max_detections or s.num_rois,
-        refine=s.refine if refine is None else refine)
+        refine=s.refine if refine is None else refine))
+    dets["rpn_scores"] = jnp.take_along_axis(stage["roi_scores"], dets["roi_indices"], axis=1)
+    return dets
 
 
 def predict(model: TwoStageDetector, variables, batch):
@@ -333,6 +336,4 @@ def network_detections(detector, variables, grid, mask, sizes, stage: str = "aut
         outputs = rpn.apply(variables, grid, False)
         return proposals_from_outputs(rpn, outputs, mask, sizes), outputs
     stage_out = stage_outputs(detector, variables, {"grid": grid, "mask": mask, "sizes": sizes})
-    dets = dict(detections(detector, stage_out, refine=stage == "refine"))
-    dets["rpn_scores"] = jnp.take_along_axis(stage_out["roi_scores"], dets["roi_indices"], axis=1)
-    return dets, stage_out["rpn_outputs"]
+    return detections(detector, stage_out, refine=stage == "refine"), stage_out["rpn_outputs"]
