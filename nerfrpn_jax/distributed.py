@@ -19,14 +19,16 @@ TPU and fill in what is unset. One process with nothing set initialises nothing.
 
 ``initialize`` must run before anything touches a jax device. `add_flags` adds the flags
 above to a command's parser and `settings_from_args` resolves them (``nerfrpn train`` and
-``nerfrpn nerf fit-many`` share them).
+``nerfrpn nerf fit-many`` share them). `barrier` is where processes that work apart (``data
+build``'s stages, ``nerf fit-many``'s shares) wait for each other.
 
-Imports nothing from the package (jax only inside `initialize`): every layer may use it.
+Imports nothing from the package (jax and orbax only inside functions): every layer may use it.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import os
 from collections.abc import Mapping
 
@@ -34,6 +36,10 @@ ENV_COORDINATOR = "JAX_COORDINATOR_ADDRESS"
 ENV_NUM_PROCESSES = "JAX_NUM_PROCESSES"
 ENV_PROCESS_ID = "JAX_PROCESS_ID"
 ENV_LOCAL_DEVICE_IDS = "JAX_LOCAL_DEVICE_IDS"
+# How long `barrier` waits by default: longer than any stage one process runs alone (rendering
+# and fitting thousands of rooms).
+BARRIER_TIMEOUT_S = 72 * 3600
+_barrier_calls = itertools.count()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -175,3 +181,24 @@ def initialize(settings: DistributedSettings, *, timeout_s: int = 300) -> bool:
             initialization_timeout=timeout_s,
         )
     return True
+
+
+def barrier(name: str) -> None:
+    """Waits until every process has called ``barrier`` with this name (no-op for one process).
+
+    The coordination service's barrier (orbax's `get_barrier_sync_fn`, on the client that
+    ``jax.distributed.initialize`` started; `BARRIER_TIMEOUT_S` asked for), not a device
+    collective: the first collective of a run sets up the CPU collectives with a fixed 30 s
+    deadline, so a process that reached ``sync_global_devices`` more than 30 s before the
+    others failed (``data build``: they wait while process 0 renders the rooms). Every process
+    must meet the same barriers in the same order; the n-th call's key is ``name#n``, so a
+    name may repeat.
+    """
+    import jax
+
+    index = next(_barrier_calls)
+    if jax.process_count() == 1:
+        return
+    from orbax.checkpoint import multihost
+
+    multihost.get_barrier_sync_fn()(key=f"{name}#{index}", timeout_ms=BARRIER_TIMEOUT_S * 1000)

@@ -34,22 +34,12 @@ import json
 import os
 from typing import Optional
 
-from nerfrpn_jax import files
+from nerfrpn_jax import distributed, files
 from nerfrpn_jax.errors import DivergedError, InputError
 
 SYNTH_DIR, RUNS_DIR, NERF_DIR, MERGED_DIR = "synth", "runs", "nerf", "merged"
 ORACLE_PREFIX, NERF_PREFIX = "oracle_", "nerf_"
 STOP_AFTER = ("synth", "fit")
-
-
-def _barrier(name: str) -> None:
-    """All processes meet here (a no-op for one process)."""
-    import jax
-
-    if jax.process_count() > 1:
-        from jax.experimental import multihost_utils
-
-        multihost_utils.sync_global_devices(f"nerfrpn data build: {name}")
 
 
 def _check_synth(meta_path: str, synth_config) -> None:
@@ -143,7 +133,7 @@ def build_dataset(
             with files.staged_dir(synth, overwrite=True) as tmp:
                 generate_dataset(tmp, synth_config, progress=progress)
         stages["synth"] = "done"
-    _barrier("synth")
+    distributed.barrier("nerfrpn data build: synth")
     if stop_after == "synth":
         return {**result, "stages": {**stages, "fit": "not run", "merge": "not run"}}
 
@@ -152,7 +142,8 @@ def build_dataset(
         os.path.join(synth, "nerf"), runs, config, scenes_per_step=scenes_per_step,
         sample_to=nerf, bbox_from=synth, progress=progress, **(fit_kwargs or {}),
     )
-    _barrier("summary written")  # process 0 writes runs/summary.json after fit-many's own barrier
+    # process 0 writes runs/summary.json after fit-many's own barrier
+    distributed.barrier("nerfrpn data build: summary written")
     summary = {**files.read_json(os.path.join(runs, fit_many.SUMMARY_FILE)),
                "fitted_here": fitted["fitted_here"], "diverged_here": fitted["diverged_here"]}
     result["fit"] = summary
@@ -177,7 +168,7 @@ def build_dataset(
             with files.staged_dir(merged, overwrite=True) as tmp:
                 merge_datasets(tmp, sources)
         stages["merge"] = "done"
-    _barrier("merge")
+    distributed.barrier("nerfrpn data build: merge")
     split = layout.load_split(split_file)
     result["merged"] = {"out": merged, "split_file": split_file,
                         "scenes": {s: len(v) for s, v in split.items()}}

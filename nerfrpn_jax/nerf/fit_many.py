@@ -43,7 +43,7 @@ grouped by their checkpoint step, so an interrupted group restarts from its last
 
 Processes. Scene i of the sorted scene names belongs to process ``i % process_count``; each
 process fits its share on its own local devices with no communication. At the end all
-processes meet at a barrier (a collective over all devices) and process 0 writes the summary
+processes meet at a barrier (`nerfrpn_jax.distributed.barrier`) and process 0 writes the summary
 from the run folders, so ``runs_dir`` must be one shared filesystem across hosts.
 
 ``sample_to``: each fitted scene's grid is sampled like ``nerf sample`` (alpha, RGB averaged
@@ -68,7 +68,7 @@ from typing import Any, Optional
 import jax
 import numpy as np
 
-from nerfrpn_jax import files, training
+from nerfrpn_jax import distributed, files, training
 from nerfrpn_jax.errors import InputError, MissingInputError
 from nerfrpn_jax.nerf import field as field_lib
 from nerfrpn_jax.nerf import hashgrid, occupancy, rays, render, run_folder, sampler
@@ -618,10 +618,7 @@ def fit_many(
             if done and not os.path.isfile(layout.features_path(sample_to, name)):
                 sample_run_to(os.path.join(runs_dir, name), name, sample_to, bbox_from, max_res)
     seconds = time.perf_counter() - start
-    if n_processes > 1:
-        from jax.experimental import multihost_utils
-
-        multihost_utils.sync_global_devices("nerf fit-many: every share done")
+    distributed.barrier("nerf fit-many: every share done")
     extra = {"fitted_here": fitted, "diverged_here": failed, "seconds": seconds,
              "scenes_per_hour": len(fitted) / seconds * 3600 if fitted and seconds > 0 else None,
              "scenes_per_step": scenes_per_step, "local_devices": len(devices), "processes": n_processes}

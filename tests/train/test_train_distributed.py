@@ -41,3 +41,39 @@ def test_incomplete_settings_fail_clearly(kwargs, message):
 
 def test_auto_detection_defers_to_jax():
     assert resolve_settings(cluster_detection="auto", environ={}).multi_process
+
+
+_BARRIER_WORKER = """
+import json, sys, time
+from nerfrpn_jax import distributed
+port, pid = int(sys.argv[1]), int(sys.argv[2])
+distributed.initialize(distributed.resolve_settings(
+    coordinator_address=f"127.0.0.1:{port}", num_processes=2, process_id=pid, environ={}))
+import jax
+jax.devices()  # both backends up, as in `data build` (a later start would hold process 1 there)
+if pid == 0:
+    time.sleep(35)  # process 0 comes 5 s past the 30 s deadline of the CPU collectives' set-up
+start = time.time()
+distributed.barrier("stage")
+distributed.barrier("stage")  # a name may repeat
+print(json.dumps({"waited": time.time() - start}))
+"""
+
+
+def test_barrier_waits_35_s_for_process_0():
+    """`data build`'s processes wait at a barrier while process 0 renders the rooms; with a
+    device collective there (``sync_global_devices``) the others failed after 30 s."""
+    import json
+    import socket
+    import subprocess
+    import sys
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    procs = [subprocess.Popen([sys.executable, "-c", _BARRIER_WORKER, str(port), str(i)],
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for i in range(2)]
+    outs = [p.communicate(timeout=120)[0] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], outs
+    waited = [json.loads(o.strip().splitlines()[-1])["waited"] for o in outs]
+    assert waited[0] < 30 and waited[1] > 30, waited
