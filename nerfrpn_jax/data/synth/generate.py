@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from nerfrpn_jax import files
+from nerfrpn_jax.data.synth.room import SHELLS
 from nerfrpn_jax.data.synth.transforms import ViewConfig
 
 SPLIT_FILE = "synth_split.npz"
@@ -46,6 +47,8 @@ class SynthConfig:
       corrupt: corruption spec (see `corruption.parse_corruption`) or None.
       room_yaw: how each room stands in the grid (`scene_room_yaw`): "none" (walls along the
         grid axes), "uniform" (a yaw per room, U[-45, 45) degrees), or a fixed angle in degrees.
+      shell: "box" (four plain walls) or "varied" (a filled corner and pillars:
+        `nerfrpn_jax.data.synth.room.add_structures`).
       views: image options.
     """
 
@@ -56,6 +59,7 @@ class SynthConfig:
     preview: bool = False
     corrupt: str | None = None
     room_yaw: str = "none"
+    shell: str = "box"
     views: ViewConfig = ViewConfig()
 
     def __post_init__(self):
@@ -64,6 +68,8 @@ class SynthConfig:
         if self.max_res < 8:
             raise ValueError(f"SynthConfig: max_res must be >= 8, found {self.max_res}")
         scene_room_yaw(self.room_yaw, 0)  # validates the spec
+        if self.shell not in SHELLS:
+            raise ValueError(f"SynthConfig: shell must be one of {', '.join(SHELLS)}, found {self.shell!r}")
 
 
 def scene_name(index: int) -> str:
@@ -119,7 +125,7 @@ def make_one(out: str, index: int, config: SynthConfig) -> dict:
     name = scene_name(index)
     seed = scene_seed(config.seed, index)
     scene = generate_scene(seed, config.max_res, name=name, corrupt=config.corrupt,
-                           room_yaw=scene_room_yaw(config.room_yaw, seed))
+                           room_yaw=scene_room_yaw(config.room_yaw, seed), shell=config.shell)
     t_grid = time.perf_counter() - t0
     save_scene(
         out, name, scene.rgbsigma, scene.frame.bbox_min, scene.frame.bbox_max, scene.boxes_voxel,

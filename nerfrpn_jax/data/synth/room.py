@@ -1,4 +1,6 @@
-"""The room shell (never labelled): floor, four walls, optional ceiling, door, windows.
+"""The room shell (never labelled): floor, four walls, optional ceiling, door, windows, and
+in the "varied" shell (`add_structures`) a filled corner that makes the room L-shaped and
+free-standing pillars.
 
 Room frame (metres, z up): the interior is ``[-Lx/2, Lx/2] x [-Ly/2, Ly/2] x [0, H]`` with
 the floor at z = 0. The room is laid out in this frame; `Room.turned` then turns it by a yaw
@@ -27,6 +29,7 @@ from nerfrpn_jax.data.synth.textures import CHECKER, NOISE, PLAIN, PLANKS, STRIP
 WALL_THICKNESS = 0.15  # metres, also the floor and ceiling slab thickness
 GRID_MARGIN = 0.15  # metres added around the interior on every side for the grid box
 BASEBOARD_DEPTH = 0.012  # metres; furniture against a wall keeps at least this gap
+SHELLS = ("box", "varied")  # `SynthConfig.shell`: four plain walls, or `add_structures`
 
 
 @dataclasses.dataclass(frozen=True)
@@ -79,6 +82,8 @@ class Room:
         the wall coordinate (metres along `Wall.tangent` from its origin) and the heights
         they occupy, so wall decorations and baseboards can avoid them.
       yaw: radians CCW about +z from the room frame to the world (`turned`).
+      structures: the room-frame bounds (lo, hi), each (3,) metres, of the solid structures
+        `add_structures` put in the interior (a round pillar's are its square hull).
 
     The layout helpers (`walls`, ``keepouts``, ``openings``, `interior_min` / `interior_max`)
     are in the room frame; ``parts``, ``light_position``, `grid_min` / `grid_max` are world.
@@ -91,6 +96,7 @@ class Room:
     light_position: np.ndarray
     openings: list[tuple[int, float, float, float, float]]
     yaw: float = 0.0
+    structures: tuple[tuple[np.ndarray, np.ndarray], ...] = ()
 
     @property
     def interior_min(self) -> np.ndarray:
@@ -111,11 +117,14 @@ class Room:
 
     def inside(self, points, margin_lo=0.0, margin_hi=0.0) -> np.ndarray:
         """(...) bool: world points strictly inside the interior shrunk by ``margin_lo`` at its
-        lower faces and ``margin_hi`` at its upper ones (metres, scalars or (3,))."""
+        lower faces and ``margin_hi`` at its upper ones (metres, scalars or (3,)), and outside
+        every structure's bounds grown by the same margins."""
         q = self.to_room(points)
-        lo = self.interior_min + np.asarray(margin_lo, np.float64)
-        hi = self.interior_max - np.asarray(margin_hi, np.float64)
-        return ((q > lo) & (q < hi)).all(axis=-1)
+        m_lo, m_hi = np.asarray(margin_lo, np.float64), np.asarray(margin_hi, np.float64)
+        keep = ((q > self.interior_min + m_lo) & (q < self.interior_max - m_hi)).all(axis=-1)
+        for lo, hi in self.structures:
+            keep &= ~((q > lo - m_hi) & (q < hi + m_lo)).all(axis=-1)
+        return keep
 
     @property
     def grid_min(self) -> np.ndarray:
@@ -303,3 +312,57 @@ def make_room(rng: np.random.Generator, size=None, has_ceiling: bool | None = No
         lamp = Material((1.0, 0.98, 0.92), (1.0, 0.98, 0.92), PLAIN, 0.3)
         parts.append(cylinder((light[0], light[1], h - 0.03), float(rng.uniform(0.3, 0.5)), 0.06, lamp))
     return Room(size, has_ceiling, parts, keepouts, light, openings)
+
+
+def add_structures(room: Room, rng: np.random.Generator) -> Room:
+    """The "varied" shell: unlabelled structure that a box room lacks, in the room frame.
+
+    * With probability 0.6 a filled corner: a solid block from floor to ceiling over the
+      corner's [0.2, 0.38] x [0.2, 0.38] of the interior's sides, so the free floor is
+      L-shaped: the first corner, in random order, whose walls hold no door or window within
+      the block (none if there is no such corner; the centre, where the light hangs, stays free).
+    * 0-2 pillars from floor to ceiling (square 0.25-0.5 m or round 0.25-0.45 m across),
+      at least 0.3 m off the walls, clear of doorways and the block, not under the light.
+
+    Each structure gets the walls' material and a `KeepOut` over it grown by 0.05 m, so no
+    labelled object overlaps it; cameras keep clear of it like of any part. Draws from
+    ``rng`` only (the caller's own stream, so box rooms of a seed are unchanged).
+    """
+    if room.yaw != 0.0:
+        raise ValueError("add_structures: expects a room that is not turned yet")
+    lx, ly, h = 0.5 * room.size[0], 0.5 * room.size[1], room.size[2]
+    material = room.parts[1].material  # the south wall's
+    parts, keepouts, structures = list(room.parts), list(room.keepouts), []
+    top = h + (WALL_THICKNESS if room.has_ceiling else 0.0)
+
+    def add(part: Part, lo, hi) -> None:
+        parts.append(part)
+        structures.append((lo, hi))
+        keepouts.append(KeepOut(np.array([lo[0] - 0.05, lo[1] - 0.05, 0.0]),
+                                np.array([hi[0] + 0.05, hi[1] + 0.05, h])))
+
+    def blocked(lo, hi, margin: float) -> bool:
+        return any(np.all(lo[:2] - margin < k.hi[:2]) and np.all(k.lo[:2] < hi[:2] + margin) for k in keepouts)
+
+    if rng.random() < 0.6:
+        fx, fy = rng.uniform(0.2, 0.38, 2)
+        for c in rng.permutation(4):  # the first corner whose walls are free there
+            sx, sy = (1 if c & 1 else -1), (1 if c & 2 else -1)
+            x0, x1 = sorted((sx * lx, sx * lx * (1 - 2 * fx)))
+            y0, y1 = sorted((sy * ly, sy * ly * (1 - 2 * fy)))
+            lo, hi = np.array([x0, y0, 0.0]), np.array([x1, y1, top])
+            if not blocked(lo, hi, 0.0):  # doors and windows have keep-outs on their walls
+                add(box_from_bounds(lo, hi, material), lo, hi)
+                break
+    for _ in range(int(rng.choice(3, p=[0.4, 0.4, 0.2]))):
+        round_pillar = rng.random() < 0.4
+        half = 0.5 * float(rng.uniform(0.25, 0.45) if round_pillar else rng.uniform(0.25, 0.5))
+        for _ in range(20):
+            c = rng.uniform([-lx + 0.3 + half, -ly + 0.3 + half], [lx - 0.3 - half, ly - 0.3 - half])
+            lo, hi = np.array([c[0] - half, c[1] - half, 0.0]), np.array([c[0] + half, c[1] + half, top])
+            if not blocked(lo, hi, 0.3) and np.hypot(*(c - room.light_position[:2])) > half + 0.6:
+                part = (cylinder((c[0], c[1], 0.5 * top), 2 * half, top, material) if round_pillar
+                        else box_from_bounds(lo, hi, material))
+                add(part, lo, hi)
+                break
+    return dataclasses.replace(room, parts=parts, keepouts=keepouts, structures=tuple(structures))

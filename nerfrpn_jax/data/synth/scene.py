@@ -5,6 +5,10 @@ the room shell, the furniture layout and clutter, the parts' textures, the oracl
 its corruption all draw from streams derived from ``seed`` (the grid resolution never
 changes the layout, so the same seed at max-res 64 and 160 is the same room).
 
+``shell`` "varied" adds unlabelled structure to the box room before anything is placed
+(`room.add_structures`: a filled corner, pillars), drawn from a stream of its own, so the
+"box" rooms of a seed are the same with or without the option.
+
 ``room_yaw`` turns the finished room about +z before it is gridded: the walls, and with them
 every wall-aligned bed, sofa and wardrobe, then stand at that yaw in the grid, as rooms do in a
 NeRF's arbitrary frame. The layout is drawn in the room frame, but round objects are boxed in
@@ -26,7 +30,7 @@ from nerfrpn_jax.data.synth.placement import MAX_OBJECTS, PlacedObject
 from nerfrpn_jax.data.synth.recipes import lay_out
 from nerfrpn_jax.data.synth.collision import rotate_xy
 from nerfrpn_jax.data.synth.primitives import BACKGROUND, CLUTTER, PartTable, transform_parts
-from nerfrpn_jax.data.synth.room import Room, make_room
+from nerfrpn_jax.data.synth.room import SHELLS, Room, add_structures, make_room
 
 
 
@@ -101,6 +105,7 @@ def generate_scene(
     has_ceiling: bool | None = None,
     corrupt: str | dict | None = None,
     room_yaw: float = 0.0,
+    shell: str = "box",
     supersample: int = 4,
 ) -> SynthScene:
     """Generates one room.
@@ -114,6 +119,7 @@ def generate_scene(
       has_ceiling: force the ceiling on/off (default random, 70 % on).
       corrupt: corruption spec (see `corruption.parse_corruption`), None for the clean oracle.
       room_yaw: radians CCW about +z by which the room stands turned in the world (module doc).
+      shell: "box" (four plain walls) or "varied" (`room.add_structures`).
       supersample: sub-samples per axis for the occupancy of round parts.
     """
     seed = int(seed)
@@ -121,7 +127,11 @@ def generate_scene(
     layout_rng, texture_rng, corrupt_rng = (
         np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(3)
     )
+    if shell not in SHELLS:
+        raise ValueError(f"generate_scene: shell must be one of {', '.join(SHELLS)}, found {shell!r}")
     room = make_room(layout_rng, room_size, has_ceiling)
+    if shell == "varied":
+        room = add_structures(room, np.random.default_rng(np.random.SeedSequence([seed, 0x5348454C])))
     room_type, lay = lay_out(room, layout_rng, room_type, axes_yaw=-room_yaw)
     objects, clutter = list(lay.objects), list(lay.clutter)
     if room_yaw != 0.0:

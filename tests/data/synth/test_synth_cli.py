@@ -74,6 +74,21 @@ def test_synth_is_deterministic_and_rejects_bad_options(tmp_path, capsys):
     assert "unknown corruption" in capsys.readouterr().err
     with pytest.raises(ValueError):
         SynthConfig(num_scenes=0)
+    with pytest.raises(ValueError, match="shell must be one of box, varied"):
+        SynthConfig(num_scenes=1, shell="round")
+
+
+def test_synth_varied_shell(tmp_path):
+    out = tmp_path / "v"
+    args = ["--num-scenes", "2", "--seed", "4", "--max-res", "16", "--shell", "varied", "--quiet"]
+    assert main(["data", "synth", "--out", str(out), *args]) == 0
+    meta = json.loads((out / "synth_meta.json").read_text())
+    assert meta["config"]["shell"] == "varied"
+    box = tmp_path / "b"
+    assert main(["data", "synth", "--out", str(box), *args[:-3], "--quiet"]) == 0
+    differ = [not np.array_equal(np.load(out / "features" / f"synth_0000{i}.npz")["rgbsigma"],
+                                 np.load(box / "features" / f"synth_0000{i}.npz")["rgbsigma"]) for i in range(2)]
+    assert any(differ)
 
 
 def test_split_is_deterministic_and_about_80_10_10():

@@ -15,8 +15,9 @@ from nerfrpn_jax.data.synth.transforms import DEPTH_UNIT, ViewConfig, load_trans
 
 @pytest.fixture(scope="module")
 def scene():
-    # A room turned in the world (room_yaw): cameras are drawn in its own frame, rays in the world.
-    return generate_scene(21, 32, has_ceiling=True, room_yaw=0.5)
+    # A room turned in the world (room_yaw): cameras are drawn in its own frame, rays in the world;
+    # its "varied" shell has a pillar the cameras keep clear of.
+    return generate_scene(21, 32, has_ceiling=True, room_yaw=0.5, shell="varied")
 
 
 @pytest.fixture(scope="module")
@@ -63,9 +64,11 @@ def test_vertical_rays_hit_part_tops_at_their_analytic_height(scene):
     sloped side of a frustum that narrows upwards (lamp shades, foliage)."""
     mesh = scene.mesh
     rng = np.random.default_rng(2)
-    xy = rng.uniform(scene.room.interior_min[:2] + 0.01, scene.room.interior_max[:2] - 0.01, (300, 2))
+    xy = rng.uniform(scene.room.interior_min[:2] + 0.01, scene.room.interior_max[:2] - 0.01, (400, 2))
     z0 = scene.room.size[2] - 0.01
-    origins = scene.room.to_world(np.concatenate([xy, np.full((300, 1), z0)], 1))
+    origins = scene.room.to_world(np.concatenate([xy, np.full((400, 1), z0)], 1))
+    origins = origins[scene.room.inside(origins)][:300]  # not inside the pillar
+    assert len(origins) == 300
     t, face = mesh.cast(origins, np.tile([0.0, 0.0, -1.0], (300, 1)))
     assert (face >= 0).all()
     part = mesh.face_part[face]
@@ -128,7 +131,7 @@ def test_depth_pngs_reproject_to_the_surface(scene, capture):
 def test_cameras_are_inside_the_room_and_clear_of_furniture(scene, capture):
     _, transforms = capture
     eyes = np.array([f["transform_matrix"] for f in transforms["frames"]])[:, :3, 3]
-    assert scene.room.inside(eyes).all()
+    assert scene.room.structures and scene.room.inside(eyes).all()
     assert (scene.parts.signed_distance(eyes).min(axis=1) > 0.15).all()
 
 

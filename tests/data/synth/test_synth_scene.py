@@ -23,12 +23,15 @@ def owner_grid(scene) -> np.ndarray:
     return np.where(scene.part_id >= 0, owner, EMPTY).astype(np.int32)
 
 
-TURNED = 0.6  # room_yaw (radians) of the fixture's last room
+TURNED = 0.6  # room_yaw (radians) of the fixture's turned room
+VARIED = 36  # seed of the fixture's "varied" shell room: a filled corner and a round pillar
 
 
 @pytest.fixture(scope="module")
 def scenes():
-    return [generate_scene(s, 40) for s in SEEDS] + [generate_scene(14, 40, room_yaw=TURNED)]
+    """Box rooms, a turned one, a turned "varied" one (every invariant below holds for each)."""
+    return [generate_scene(s, 40) for s in SEEDS] + [
+        generate_scene(14, 40, room_yaw=TURNED), generate_scene(VARIED, 40, shell="varied", room_yaw=TURNED)]
 
 
 def _object_parts(scene, k):
@@ -238,7 +241,7 @@ def test_a_turned_room_stands_at_its_yaw(scenes):
     boxed in the world axes, and the grid covers the turned shell."""
     from nerfrpn_jax.boxes.convention import yaw_from_axis
 
-    turned = scenes[-1]
+    turned = scenes[len(SEEDS)]  # the turned box room
     assert turned.room.yaw == TURNED
     square = np.array([o.furniture.round_footprint for o in turned.objects])
     on_wall = np.array([o.wall >= 0 for o in turned.objects]) & ~square
@@ -273,6 +276,48 @@ def test_room_yaw_specs():
     for bad in ("sideways", "nan", "inf"):
         with pytest.raises(ValueError, match="room yaw"):
             SynthConfig(num_scenes=1, room_yaw=bad)
+
+
+def test_varied_shell_adds_a_filled_corner_and_pillars_that_nothing_enters():
+    box, varied = generate_scene(VARIED, 40), generate_scene(VARIED, 40, shell="varied")
+    n = len(box.room.parts)
+    assert varied.room.parts[:n] == box.room.parts  # the box shell itself is unchanged
+    extra = varied.room.parts[n:]
+    assert [p.kind for p in extra] == [BOX, 1]  # the corner block, a round pillar
+    lo, hi = varied.room.interior_min, varied.room.interior_max
+    corner = extra[0]
+    c_lo, c_hi = np.subtract(corner.centre, np.divide(corner.size, 2)), np.add(corner.centre, np.divide(corner.size, 2))
+    # The block fills a corner: it meets two walls, over 20-38 % of each side.
+    touches = [np.isclose(c_lo[a], lo[a]) or np.isclose(c_hi[a], hi[a]) for a in (0, 1)]
+    assert all(touches)
+    frac = (c_hi - c_lo)[:2] / (hi - lo)[:2]
+    assert ((frac > 0.199) & (frac < 0.381)).all(), frac
+    # Nothing labelled enters a structure: sample every object's parts, test against the structures.
+    ids = np.flatnonzero(varied.parts.owner >= 0)
+    points = _sample_in_parts(varied.parts, ids, np.random.default_rng(0), n_per_part=16)
+    structures = np.arange(n, len(varied.room.parts))  # the room's parts come first in the table
+    assert not _strictly_inside(varied.parts, structures, points, margin=1e-3).any()
+    # Their voxels are shell (never labelled), and no label box reaches into the block.
+    owner = owner_grid(varied)
+    assert (owner[varied.part_id >= 0][np.isin(varied.part_id[varied.part_id >= 0], structures)] == BACKGROUND).all()
+    for b in varied.boxes_world:
+        fp = shapely.geometry.Polygon(box_corners_bev(b[None])[0])
+        block = shapely.geometry.box(c_lo[0], c_lo[1], c_hi[0], c_hi[1])
+        assert fp.intersection(block).area < 1e-6
+    with pytest.raises(ValueError, match="shell"):
+        generate_scene(3, 24, shell="round")
+
+
+def test_varied_shells_vary():
+    """Over 24 seeds the option makes L-shaped rooms and pillars, in some but not all rooms."""
+    counts = []
+    for seed in range(24):
+        room = generate_scene(seed, 16, shell="varied").room
+        extra = room.parts[len(generate_scene(seed, 16).room.parts):]
+        counts.append((sum(max(p.size[:2]) > 0.6 for p in extra), sum(max(p.size[:2]) <= 0.6 for p in extra)))
+    corners, pillars = np.array(counts).T
+    assert 6 <= corners.sum() <= 20 and corners.max() == 1
+    assert 6 <= pillars.sum() <= 40 and pillars.max() <= 2
 
 
 def test_room_options():
