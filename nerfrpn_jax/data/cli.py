@@ -1,7 +1,7 @@
 """`nerfrpn data ...`: make the synthetic dataset, validate a dataset on disk, merge datasets.
 
   nerfrpn data synth --out OUT --num-scenes N --seed S --max-res R [--images] [--preview] [--corrupt SPEC]
-      [--room-yaw SPEC] [--shell box|varied]
+      [--room-yaw SPEC] [--shell box|varied] [--yaw-mix walls|free]
   nerfrpn data validate --data-root DIR --split-file F [--density MODE] [--json]
   nerfrpn data merge --out OUT --source DIR[,prefix=P][,split=S][,repeat=K] [--source ...] [--copy]
   nerfrpn data build --out ROOT --num-scenes N --seed S [--max-res R] [--stop-after STAGE] [multi-process
@@ -65,9 +65,14 @@ def register(subparsers) -> None:
              "'uniform' (a yaw per room in [-45, 45) degrees) or a fixed angle in degrees",
     )
     synth.add_argument(
-        "--shell", choices=("box", "varied"), default="box",
+        "--shell", default="box", metavar="{box,varied}",  # checked by SynthConfig
         help="the room shell: 'box' (four plain walls, default) or 'varied' (a filled corner that makes "
              "the room L-shaped, pillars; never labelled)",
+    )
+    synth.add_argument(
+        "--yaw-mix", default="walls", metavar="{walls,free}",
+        help="objects stood freely in the room (tables, sofas, ottomans, ...): 'walls' (along the walls half of "
+             "the time, default) or 'free' (a uniform yaw each)",
     )
     synth.add_argument("--views-general", type=argtypes.positive_int, default=100, help="general views per room (default 100)")
     synth.add_argument(
@@ -146,6 +151,7 @@ def run_synth(args: argparse.Namespace) -> int:
         config = SynthConfig(
             num_scenes=args.num_scenes, seed=args.seed, max_res=args.max_res, images=args.images,
             preview=args.preview, corrupt=args.corrupt, room_yaw=args.room_yaw, shell=args.shell,
+            yaw_mix=args.yaw_mix,
             views=views,
         )
     except ValueError as e:

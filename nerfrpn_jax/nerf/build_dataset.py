@@ -67,6 +67,7 @@ def build_dataset(
     max_res: int = 64,
     room_yaw: str = "none",
     shell: str = "box",
+    yaw_mix: str = "walls",
     steps: Optional[int] = None,
     scenes_per_step: int = 4,
     image_size: int = 128,
@@ -81,7 +82,7 @@ def build_dataset(
 
     Args:
       root: output folder (shared by all processes).
-      num_scenes, seed, max_res, room_yaw, shell: as ``nerfrpn data synth`` (max_res voxels along each
+      num_scenes, seed, max_res, room_yaw, shell, yaw_mix: as ``nerfrpn data synth`` (max_res voxels along each
         grid's longest side; the NeRF grids reuse the oracle grids' frames).
       steps, scenes_per_step: NeRF training steps (None: `TrainConfig`'s) and K of fit-many.
       image_size, views_general, views_per_object: the renders (`ViewConfig`).
@@ -116,7 +117,8 @@ def build_dataset(
     views = ViewConfig(general=views_general, per_object=views_per_object, size=image_size)
     try:
         synth_config = SynthConfig(num_scenes=num_scenes, seed=seed, max_res=max_res, images=True,
-                                   room_yaw=room_yaw, shell=shell, views=views)
+                                   room_yaw=room_yaw, shell=shell,
+                                   yaw_mix=yaw_mix, views=views)
     except ValueError as e:
         raise InputError(str(e)) from e
     meta = os.path.join(synth, META_FILE)

@@ -182,8 +182,11 @@ def _register_build(sub) -> None:
     build.add_argument("--max-res", type=int, default=64, help="voxels along each grid's longest side")
     build.add_argument("--room-yaw", default="none", metavar="SPEC",
                        help="how each room stands in the grid, as `data synth --room-yaw` (default none)")
-    build.add_argument("--shell", choices=("box", "varied"), default="box",
+    # --shell and --yaw-mix are checked by SynthConfig (one line, exit 2)
+    build.add_argument("--shell", default="box", metavar="{box,varied}",
                        help="the room shell, as `data synth --shell` (default box)")
+    build.add_argument("--yaw-mix", default="walls", metavar="{walls,free}",
+                       help="yaws of the objects stood freely, as `data synth --yaw-mix` (default walls)")
     build.add_argument("--steps", type=int, default=None, help="NeRF training steps (default: TrainConfig's)")
     build.add_argument("--scenes-per-step", type=int, default=4, help="scenes per device in one step (K)")
     build.add_argument("--image-size", type=int, default=128, help="render width = height in pixels")
@@ -287,7 +290,7 @@ def run_build(args) -> int:
 
     summary = build_dataset.build_dataset(
         args.out, num_scenes=args.num_scenes, seed=args.seed, max_res=args.max_res, room_yaw=args.room_yaw,
-        shell=args.shell, steps=args.steps,
+        shell=args.shell, yaw_mix=args.yaw_mix, steps=args.steps,
         scenes_per_step=args.scenes_per_step, image_size=args.image_size, views_general=args.views_general,
         views_per_object=args.views_per_object, stop_after=args.stop_after, progress=not args.quiet,
     )

@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from nerfrpn_jax import files
+from nerfrpn_jax.data.synth.recipes import YAW_MIXES
 from nerfrpn_jax.data.synth.room import SHELLS
 from nerfrpn_jax.data.synth.transforms import ViewConfig
 
@@ -49,6 +50,8 @@ class SynthConfig:
         grid axes), "uniform" (a yaw per room, U[-45, 45) degrees), or a fixed angle in degrees.
       shell: "box" (four plain walls) or "varied" (a filled corner and pillars:
         `nerfrpn_jax.data.synth.room.add_structures`).
+      yaw_mix: "walls" (objects stood freely in the room follow the walls half of the time)
+        or "free" (a uniform yaw for each of them).
       views: image options.
     """
 
@@ -60,6 +63,7 @@ class SynthConfig:
     corrupt: str | None = None
     room_yaw: str = "none"
     shell: str = "box"
+    yaw_mix: str = "walls"
     views: ViewConfig = ViewConfig()
 
     def __post_init__(self):
@@ -70,6 +74,8 @@ class SynthConfig:
         scene_room_yaw(self.room_yaw, 0)  # validates the spec
         if self.shell not in SHELLS:
             raise ValueError(f"SynthConfig: shell must be one of {', '.join(SHELLS)}, found {self.shell!r}")
+        if self.yaw_mix not in YAW_MIXES:
+            raise ValueError(f"SynthConfig: yaw_mix must be one of {', '.join(YAW_MIXES)}, found {self.yaw_mix!r}")
 
 
 def scene_name(index: int) -> str:
@@ -125,7 +131,8 @@ def make_one(out: str, index: int, config: SynthConfig) -> dict:
     name = scene_name(index)
     seed = scene_seed(config.seed, index)
     scene = generate_scene(seed, config.max_res, name=name, corrupt=config.corrupt,
-                           room_yaw=scene_room_yaw(config.room_yaw, seed), shell=config.shell)
+                           room_yaw=scene_room_yaw(config.room_yaw, seed), shell=config.shell,
+                           yaw_mix=config.yaw_mix)
     t_grid = time.perf_counter() - t0
     save_scene(
         out, name, scene.rgbsigma, scene.frame.bbox_min, scene.frame.bbox_max, scene.boxes_voxel,

@@ -98,10 +98,11 @@ class Layout:
     """Mutable placement state of one room: labelled objects, clutter parts."""
 
     def __init__(self, room: Room, rng: np.random.Generator, max_objects: int = MAX_OBJECTS,
-                 axes_yaw: float = 0.0):
+                 axes_yaw: float = 0.0, free_yaw: bool = False):
         self.room = room
         self.rng = rng
         self.axes_yaw = float(axes_yaw)  # `PlacedObject.axes_yaw` of every object placed
+        self.free_yaw = bool(free_yaw)  # `free` ignores its aligned_p: every yaw uniform
         self.max_objects = max_objects
         self.objects: list[PlacedObject] = []
         self.clutter: list[Part] = []
@@ -160,7 +161,8 @@ class Layout:
 
     def free(self, furniture: fur.Furniture, tries: int = 40, aligned_p: float = 0.5,
              centre_bias: float = 0.0, face_centre: bool = False) -> PlacedObject | None:
-        """Stands the object anywhere (optionally pulled towards the room centre)."""
+        """Stands the object anywhere (optionally pulled towards the room centre), at a yaw
+        along the walls with probability ``aligned_p`` (0 when the layout's ``free_yaw``)."""
         hw, hl = half_xy(furniture)
         r = np.hypot(hw, hl)
         for _ in range(tries):
@@ -169,7 +171,7 @@ class Layout:
             if face_centre:
                 d = -pos
                 yaw = float(np.arctan2(-d[0], d[1])) + float(self.rng.normal(0, 0.15))
-            elif self.rng.random() < aligned_p:
+            elif not self.free_yaw and self.rng.random() < aligned_p:
                 yaw = float(self.rng.integers(4) * np.pi / 2 + self.rng.normal(0.0, 0.03))
             else:
                 yaw = float(self.rng.uniform(-np.pi, np.pi))

@@ -24,6 +24,9 @@ from nerfrpn_jax.data.synth.placement import (
 from nerfrpn_jax.data.synth.room import Room
 
 
+YAW_MIXES = ("walls", "free")  # `SynthConfig.yaw_mix`: `lay_out`'s free_yaw off / on
+
+
 def _touch_gap(rng: np.random.Generator) -> float:
     """Gap between neighbours: exactly touching 40 % of the time, else up to 3 cm."""
     return 0.0 if rng.random() < 0.4 else float(rng.uniform(0.0, 0.03))
@@ -250,11 +253,13 @@ _FILLERS = (
 
 
 def lay_out(room: Room, rng: np.random.Generator, room_type: str | None = None,
-            target: int | None = None, axes_yaw: float = 0.0) -> tuple[str, Layout]:
+            target: int | None = None, axes_yaw: float = 0.0, free_yaw: bool = False) -> tuple[str, Layout]:
     """Places 4..20 labelled objects and their clutter. Returns (room type, layout).
 
     ``axes_yaw``: the world axes' yaw in the room frame (minus the turn the room will get), in
-    which round objects are boxed and collide (`placement.PlacedObject.axes_yaw`).
+    which round objects are boxed and collide (`placement.PlacedObject.axes_yaw`). ``free_yaw``:
+    objects stood freely in the room (`Layout.free`: tables, sofas, ottomans, ... and what is
+    placed beside them) take a uniform yaw instead of following the walls half of the time.
 
     Raises:
       RuntimeError: if fewer than `MIN_OBJECTS` fit after the fillers (rooms are >= 3 m wide,
@@ -267,7 +272,7 @@ def lay_out(room: Room, rng: np.random.Generator, room_type: str | None = None,
     area = float(room.size[0] * room.size[1])
     if target is None:
         target = int(np.clip(round(area * rng.uniform(0.28, 0.5)), MIN_OBJECTS, MAX_OBJECTS))
-    lay = Layout(room, rng, max_objects=MAX_OBJECTS, axes_yaw=axes_yaw)
+    lay = Layout(room, rng, max_objects=MAX_OBJECTS, axes_yaw=axes_yaw, free_yaw=free_yaw)
     first, others = ROOM_TYPES[room_type]
     first(lay)
     used: set[str] = set()

@@ -27,7 +27,7 @@ from nerfrpn_jax.boxes.convention import GridFrame, canonicalize_boxes
 from nerfrpn_jax.data.synth.corruption import corrupt_grid, parse_corruption
 from nerfrpn_jax.data.synth.voxelize import cubic_grid_frame, voxelize_alpha, voxel_albedo
 from nerfrpn_jax.data.synth.placement import MAX_OBJECTS, PlacedObject
-from nerfrpn_jax.data.synth.recipes import lay_out
+from nerfrpn_jax.data.synth.recipes import YAW_MIXES, lay_out
 from nerfrpn_jax.data.synth.collision import rotate_xy
 from nerfrpn_jax.data.synth.primitives import BACKGROUND, CLUTTER, PartTable, transform_parts
 from nerfrpn_jax.data.synth.room import SHELLS, Room, add_structures, make_room
@@ -106,6 +106,7 @@ def generate_scene(
     corrupt: str | dict | None = None,
     room_yaw: float = 0.0,
     shell: str = "box",
+    yaw_mix: str = "walls",
     supersample: int = 4,
 ) -> SynthScene:
     """Generates one room.
@@ -120,6 +121,8 @@ def generate_scene(
       corrupt: corruption spec (see `corruption.parse_corruption`), None for the clean oracle.
       room_yaw: radians CCW about +z by which the room stands turned in the world (module doc).
       shell: "box" (four plain walls) or "varied" (`room.add_structures`).
+      yaw_mix: "walls" (objects stood freely follow the walls half of the time) or "free"
+        (they take a uniform yaw: `recipes.lay_out`'s ``free_yaw``).
       supersample: sub-samples per axis for the occupancy of round parts.
     """
     seed = int(seed)
@@ -127,12 +130,14 @@ def generate_scene(
     layout_rng, texture_rng, corrupt_rng = (
         np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(3)
     )
+    if yaw_mix not in YAW_MIXES:
+        raise ValueError(f"generate_scene: yaw_mix must be one of {', '.join(YAW_MIXES)}, found {yaw_mix!r}")
     if shell not in SHELLS:
         raise ValueError(f"generate_scene: shell must be one of {', '.join(SHELLS)}, found {shell!r}")
     room = make_room(layout_rng, room_size, has_ceiling)
     if shell == "varied":
         room = add_structures(room, np.random.default_rng(np.random.SeedSequence([seed, 0x5348454C])))
-    room_type, lay = lay_out(room, layout_rng, room_type, axes_yaw=-room_yaw)
+    room_type, lay = lay_out(room, layout_rng, room_type, axes_yaw=-room_yaw, free_yaw=yaw_mix == "free")
     objects, clutter = list(lay.objects), list(lay.clutter)
     if room_yaw != 0.0:
         room = room.turned(room_yaw)

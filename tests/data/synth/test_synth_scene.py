@@ -320,6 +320,25 @@ def test_varied_shells_vary():
     assert 6 <= pillars.sum() <= 40 and pillars.max() <= 2
 
 
+def test_free_yaw_mix_turns_the_objects_stood_away_from_the_walls():
+    """yaw_mix "free": what `Layout.free` stands in the room takes a uniform yaw (and what is
+    placed beside it turns along), so more of the objects away from the walls are off the axes
+    (16 seeds: 27 of 47 against 21 of 56)."""
+    from nerfrpn_jax.boxes.convention import yaw_from_axis
+
+    share = {}
+    for mix in ("walls", "free"):
+        off = []
+        for seed in range(16):
+            scene = generate_scene(seed, 16, yaw_mix=mix)
+            off += [np.degrees(yaw_from_axis(np.float64(b[6]))) > 10 for o, b in zip(scene.objects, scene.boxes_world)
+                    if o.wall < 0 and not o.furniture.round_footprint]
+        share[mix] = np.mean(off)
+    assert share["free"] > share["walls"] + 0.15, share
+    with pytest.raises(ValueError, match="yaw_mix"):
+        generate_scene(3, 16, yaw_mix="random")
+
+
 def test_room_options():
     s = generate_scene(3, 24, room_size=(4.0, 3.0, 2.6), room_type="bedroom", has_ceiling=False)
     assert s.room_type == "bedroom" and "bed" in s.categories
