@@ -36,8 +36,8 @@ ENV_COORDINATOR = "JAX_COORDINATOR_ADDRESS"
 ENV_NUM_PROCESSES = "JAX_NUM_PROCESSES"
 ENV_PROCESS_ID = "JAX_PROCESS_ID"
 ENV_LOCAL_DEVICE_IDS = "JAX_LOCAL_DEVICE_IDS"
-# How long `barrier` waits by default: longer than any stage one process runs alone (rendering
-# and fitting thousands of rooms).
+# The wait `barrier` asks the coordination service for: longer than any stage one process runs
+# alone (rendering and fitting thousands of rooms).
 BARRIER_TIMEOUT_S = 72 * 3600
 _barrier_calls = itertools.count()
 

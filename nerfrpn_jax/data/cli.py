@@ -151,8 +151,7 @@ def run_synth(args: argparse.Namespace) -> int:
         config = SynthConfig(
             num_scenes=args.num_scenes, seed=args.seed, max_res=args.max_res, images=args.images,
             preview=args.preview, corrupt=args.corrupt, room_yaw=args.room_yaw, shell=args.shell,
-            yaw_mix=args.yaw_mix,
-            views=views,
+            yaw_mix=args.yaw_mix, views=views,
         )
     except ValueError as e:
         raise InputError(str(e)) from e

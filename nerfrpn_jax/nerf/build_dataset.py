@@ -82,8 +82,8 @@ def build_dataset(
 
     Args:
       root: output folder (shared by all processes).
-      num_scenes, seed, max_res, room_yaw, shell, yaw_mix: as ``nerfrpn data synth`` (max_res voxels along each
-        grid's longest side; the NeRF grids reuse the oracle grids' frames).
+      num_scenes, seed, max_res, room_yaw, shell, yaw_mix: as ``nerfrpn data synth`` (max_res
+        voxels along each grid's longest side; the NeRF grids reuse the oracle grids' frames).
       steps, scenes_per_step: NeRF training steps (None: `TrainConfig`'s) and K of fit-many.
       image_size, views_general, views_per_object: the renders (`ViewConfig`).
       train_overrides: further `TrainConfig` fields; fit_kwargs: further `fit_many` keywords
@@ -117,8 +117,7 @@ def build_dataset(
     views = ViewConfig(general=views_general, per_object=views_per_object, size=image_size)
     try:
         synth_config = SynthConfig(num_scenes=num_scenes, seed=seed, max_res=max_res, images=True,
-                                   room_yaw=room_yaw, shell=shell,
-                                   yaw_mix=yaw_mix, views=views)
+                                   room_yaw=room_yaw, shell=shell, yaw_mix=yaw_mix, views=views)
     except ValueError as e:
         raise InputError(str(e)) from e
     meta = os.path.join(synth, META_FILE)
