@@ -79,16 +79,14 @@ def test_synth_is_deterministic_and_rejects_bad_options(tmp_path, capsys):
 
 
 def test_synth_varied_shell(tmp_path):
-    out = tmp_path / "v"
-    args = ["--num-scenes", "2", "--seed", "4", "--max-res", "16", "--shell", "varied", "--quiet"]
-    assert main(["data", "synth", "--out", str(out), *args]) == 0
-    meta = json.loads((out / "synth_meta.json").read_text())
-    assert meta["config"]["shell"] == "varied"
-    box = tmp_path / "b"
-    assert main(["data", "synth", "--out", str(box), *args[:-3], "--quiet"]) == 0
-    differ = [not np.array_equal(np.load(out / "features" / f"synth_0000{i}.npz")["rgbsigma"],
-                                 np.load(box / "features" / f"synth_0000{i}.npz")["rgbsigma"]) for i in range(2)]
-    assert any(differ)
+    """--shell varied is recorded in the metadata and changes rooms of the same seeds."""
+    base = ["--num-scenes", "2", "--seed", "4", "--max-res", "16", "--quiet"]
+    varied, box = tmp_path / "v", tmp_path / "b"
+    assert main(["data", "synth", "--out", str(varied), *base, "--shell", "varied"]) == 0
+    assert main(["data", "synth", "--out", str(box), *base]) == 0
+    assert json.loads((varied / "synth_meta.json").read_text())["config"]["shell"] == "varied"
+    grids = [[np.load(root / "features" / f"synth_0000{i}.npz")["rgbsigma"] for i in range(2)] for root in (varied, box)]
+    assert any(not np.array_equal(v, b) for v, b in zip(*grids))
 
 
 def test_split_is_deterministic_and_about_80_10_10():
