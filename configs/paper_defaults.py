@@ -68,6 +68,8 @@ def base_config(preset: str = "front3d") -> ml_collections.ConfigDict:
         nms_iou=0.1,  # paper; the released scripts use 0.3
         min_size=1e-3,  # voxels
         score_threshold=0.0,
+        tta="none",  # test time only (nerfrpn detect / eval): "flips" fuses 4 mirrored views
+        tta_fuse_iou=0.3,  # IoU above which the views' boxes are fused (models/tta.py)
     ))
 
     c.optim = ml_collections.ConfigDict(dict(

@@ -2,7 +2,7 @@
 
     python experiments/eval_quality.py --out experiments/results/quality \
         --grids clean=runs/test_oracle --grids corrupted=runs/test_corrupt --grids nerf=runs/test_nerf \
-        [--checkpoint CKPT] [--split test] [--sheet-scenes 4]
+        [--checkpoint CKPT] [--tta auto|none|flips] [--split test] [--sheet-scenes 4]
 
 Each ``--grids KIND=ROOT`` is a dataset in the released layout whose scenes were never trained
 on; all its scenes are evaluated (``--split NAME`` takes one split of ROOT's split file instead).
@@ -201,6 +201,8 @@ def main(argv=None) -> int:
     parser.add_argument("--split", default=None, help="one split of each ROOT's split file (default: all scenes)")
     parser.add_argument("--sheet-scenes", type=int, default=4)
     parser.add_argument("--no-baseline", action="store_true", help="the model only (e.g. a second checkpoint)")
+    parser.add_argument("--tta", choices=("auto", "none", "flips"), default="auto",
+                        help="the model's test-time augmentation (auto: as its config says)")
     parser.add_argument("--out", default=None)
     args = parser.parse_args(argv)
     if args.rescore:
@@ -220,11 +222,12 @@ def main(argv=None) -> int:
             parser.error(f"--grids {spec!r}: expected KIND=ROOT")
         kinds[kind] = Path(root)
     out = files.check_output_dir(args.out, "--out")
-    methods = {"model": ModelMethod(load_model(args.checkpoint))}
+    methods = {"model": ModelMethod(load_model(args.checkpoint), tta=None if args.tta == "auto" else args.tta)}
     if not args.no_baseline:
         methods["threshold"] = ThresholdMethod()
     with files.staged_dir(out) as stage:
-        results = {"checkpoint": args.checkpoint or "shipped", "split": args.split or "all scenes",
+        results = {"checkpoint": args.checkpoint or "shipped", "tta": methods["model"].tta,
+                   "split": args.split or "all scenes",
                    "grids": {k: str(v) for k, v in kinds.items()}, "kinds": {},
                    "definitions": __doc__.split("\n\n", 3)[3].strip()}
         panels = []

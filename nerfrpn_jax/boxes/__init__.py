@@ -14,6 +14,7 @@ from nerfrpn_jax.boxes.convention import (
     box_corners_bev,
     box_volume,
     canonicalize_boxes,
+    nearest_parameterisation,
     validate_boxes,
     wrap_angle,
     yaw_from_axis,

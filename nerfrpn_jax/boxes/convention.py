@@ -120,6 +120,28 @@ def canonicalize_boxes(boxes):
     )
 
 
+def nearest_parameterisation(boxes, ref_theta):
+    """The same boxes re-parameterised with the yaw nearest ``ref_theta``.
+
+    Of the equivalent forms ``(w, l, theta + k pi)`` and ``(l, w, theta + pi/2 + k pi)``, the
+    one with ``theta - ref_theta`` in ``[-pi/4, pi/4)``: theta moves by the multiple of pi/2
+    that brings it there, and w and l swap where that multiple is odd. Used to compare or
+    average boxes in one form (second-stage deltas, box fusion). numpy or jnp.
+
+    Shapes: boxes (..., 7), ref_theta (...) radians -> (..., 7), same units.
+    """
+    xp = array_module(boxes, ref_theta)
+    boxes = xp.asarray(boxes)
+    diff = boxes[..., THETA] - ref_theta
+    k = xp.floor((diff + np.pi / 4) / (np.pi / 2))
+    odd = xp.mod(k, 2) == 1
+    w = xp.where(odd, boxes[..., L], boxes[..., W])
+    l = xp.where(odd, boxes[..., W], boxes[..., L])
+    theta = ref_theta + diff - k * (np.pi / 2)
+    return xp.concatenate([boxes[..., :W], w[..., None], l[..., None],
+                           boxes[..., H:THETA], theta[..., None]], axis=-1)
+
+
 def box_corners_bev(boxes):
     """BEV (top-down) corners, counter-clockwise. (..., 7) -> (..., 4, 2), same units."""
     xp = array_module(boxes)

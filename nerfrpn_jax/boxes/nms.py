@@ -33,11 +33,14 @@ def _iou_upper_bound(hull_a, vol_a, hull_b, vol_b):
     return jnp.where(union > 0, inter / jnp.where(union > 0, union, 1.0), 0.0)
 
 
-def _greedy_keep(boxes, offsets, hull, vol, groups, alive, iou_threshold, max_output, neighbours):
+def _greedy_keep(boxes, offsets, hull, vol, groups, alive, iou_threshold, max_output, neighbours,
+                 track_owner: bool = False):
     """Greedy loop: each kept box suppresses the remaining boxes it overlaps.
 
     Per kept box, the axis-aligned bound finds the boxes it could suppress; when there are at
     most `neighbours` of them only those get the exact IoU, otherwise the whole row does.
+    Returns keep (n,) bool and, with ``track_owner`` (static), owner (n,) int32: the rank among
+    the kept boxes of the box that kept or suppressed each box (-1: neither).
     """
     n = boxes.shape[0]
     index = jnp.arange(n)
@@ -48,17 +51,17 @@ def _greedy_keep(boxes, offsets, hull, vol, groups, alive, iou_threshold, max_ou
         return _iou_from_offsets(boxes[i], boxes[cols], off_i, off_c) > iou_threshold
 
     def cond(state):
-        removed, _, kept = state
+        removed, _, kept = state[:3]
         return jnp.any(alive & ~removed) & (kept < max_output)
 
     def body(state):
-        removed, keep, kept = state
-        i = jnp.argmax(alive & ~removed)  # the highest-scoring remaining box
+        before, keep, kept = state[:3]
+        i = jnp.argmax(alive & ~before)  # the highest-scoring remaining box
         candidate = (
             (_iou_upper_bound(hull[i], vol[i], hull, vol) > iou_threshold)
             & (index > i)
             & (groups == groups[i])
-            & ~removed
+            & ~before
         )
         if neighbours > 0:
             flag, cols = jax.lax.top_k(candidate.astype(jnp.float32), neighbours)
@@ -66,14 +69,21 @@ def _greedy_keep(boxes, offsets, hull, vol, groups, alive, iou_threshold, max_ou
                 jnp.sum(candidate) <= neighbours,
                 lambda r: r.at[cols].max((flag > 0) & exact(i, cols)),
                 lambda r: r | (candidate & exact(i, index)),
-                removed,
+                before,
             )
         else:
-            removed = removed | (candidate & exact(i, index))
-        return removed.at[i].set(True), keep.at[i].set(True), kept + 1
+            removed = before | (candidate & exact(i, index))
+        removed = removed.at[i].set(True)
+        new_state = (removed, keep.at[i].set(True), kept + 1)
+        if track_owner:
+            new_state += (jnp.where(removed & ~before, kept, state[3]),)
+        return new_state
 
     init = (jnp.zeros(n, bool), jnp.zeros(n, bool), jnp.int32(0))
-    return jax.lax.while_loop(cond, body, init)[1]
+    if track_owner:
+        init += (jnp.full(n, -1, jnp.int32),)
+    final = jax.lax.while_loop(cond, body, init)
+    return (final[1], final[3]) if track_owner else final[1]
 
 
 @functools.partial(jax.jit, static_argnames=("max_output", "neighbours"))

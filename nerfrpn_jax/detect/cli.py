@@ -35,6 +35,10 @@ def _method_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--stage", choices=("auto", "rpn", "rescore", "refine"), default="auto",
                    help="two-stage checkpoints: the RPN alone, or the second stage re-scoring or refining "
                         "its RoIs (auto: as the checkpoint's config says; RPN checkpoints: rpn)")
+    g.add_argument("--tta", choices=("auto", "none", "flips"), default="auto",
+                   help="test-time augmentation: 'flips' runs the model on the grid mirrored in x, y and both "
+                        "and fuses the boxes (4x the network time); auto: as the checkpoint's config says "
+                        "(the shipped model: flips)")
     g.add_argument("--input-scale", type=argtypes.float_range(0.05, 8.0), default=None, metavar="S",
                    help="resample the grid by S before the model (default: to the checkpoint's training "
                         "max-res when the longest side differs by > 5%%; 1 disables)")
@@ -127,7 +131,8 @@ def make_method(args):
     from nerfrpn_jax.detect.inference import ModelMethod
     from nerfrpn_jax.train.trained_model import load_model
 
-    return ModelMethod(load_model(args.checkpoint), input_scale=args.input_scale, stage=args.stage)
+    return ModelMethod(load_model(args.checkpoint), input_scale=args.input_scale, stage=args.stage,
+                       tta=None if args.tta == "auto" else args.tta)
 
 
 def run_eval(args: argparse.Namespace) -> int:

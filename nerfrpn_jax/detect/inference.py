@@ -26,6 +26,12 @@ per shape, so compile time is reported apart from run time):
 5. the valid boxes are mapped back to input voxels (centres and sizes divided by the
    resampling factor, theta unchanged).
 
+Test-time augmentation (``tta="flips"``, the default of a config whose ``postprocess.tta``
+says so, as the shipped model's does): steps 3-4 run on the four mirrored views of the
+padded grid as one batch (stage ``tta_views``) and stage ``fusion`` fuses their boxes
+(`nerfrpn_jax.models.tta`: weighted box fusion at ``postprocess.tta_fuse_iou``); the heatmap
+is the unmirrored view's.
+
 Two-stage models (`nerfrpn_jax.models.two_stage.TwoStageDetector`): ``stage`` picks the path.
 ``"rpn"`` runs the RPN alone (steps 3-4 as above, the RPN's own post-processing); ``"refine"``
 (the default when the checkpoint's config refines) and ``"rescore"`` run step 3 as
@@ -112,11 +118,20 @@ class ModelMethod:
     name = "model"
 
     def __init__(self, model: LoadedModel, *, input_scale: float | None = None,
-                 tolerance: float = DEFAULT_TOLERANCE, stage: str = "auto"):
+                 tolerance: float = DEFAULT_TOLERANCE, stage: str = "auto", tta: str | None = None):
+        """``tta``: "none" or "flips" (None: the config's ``postprocess.tta``, "none" when absent)."""
         self.model = model
         self.input_scale = input_scale
         self.tolerance = tolerance
+        from nerfrpn_jax.models import tta as tta_lib
         from nerfrpn_jax.models import two_stage
+
+        post_config = model.config.get("postprocess", {})
+        try:
+            self.tta = tta_lib.check_tta(post_config.get("tta", "none") if tta is None else tta)
+        except ValueError as e:
+            raise ValueError(f"{e} ({model.path})") from None
+        self.fuse_iou = float(post_config.get("tta_fuse_iou", tta_lib.DEFAULT_FUSE_IOU))
         from nerfrpn_jax.models.detector import proposals_from_outputs
 
         detector = model.detector
@@ -159,7 +174,8 @@ class ModelMethod:
 
     def describe(self) -> dict:
         return {"method": self.name, **self.model.describe(), "stage": self.stage,
-                "categories": list(self.categories),
+                "categories": list(self.categories), "tta": self.tta,
+                **({"tta_fuse_iou": self.fuse_iou} if self.tta != "none" else {}),
                 "input_scale": self.input_scale, "resample_tolerance": self.tolerance}
 
     def detect(self, item: GridInput) -> Proposals:
@@ -192,9 +208,10 @@ class ModelMethod:
         heat = lambda outputs, mask: level0_objectness(rpn, outputs, mask)  # noqa: E731
         out, timings["one_graph"], timings["one_graph_compile"] = _run_stage(
             ("one_graph", plan, self.model.detector.config, getattr(self.model.detector, "second", None),
-             self.stage),
+             self.stage, self.tta, self.fuse_iou),
             lambda p, v: graph.field_to_proposals(p, v, self.model.detector, plan, extras=heat,
-                                                  stage=self.stage), field.params,
+                                                  stage=self.stage, tta=self.tta, fuse_iou=self.fuse_iou),
+            field.params,
             self.model.variables)
         item = GridInput(field.name, np.asarray(out["grid"], np.float32), field.frame, "alpha",
                          field.gt_boxes, field.source)
@@ -225,11 +242,22 @@ class ModelMethod:
         detector = self.model.detector
         config = (detector.config, getattr(detector, "second", None), self.stage)
         sizes = jnp.asarray(plan.valid_size, jnp.float32)[None]
+        if self.tta != "none":
+            from nerfrpn_jax.models import tta as tta_lib
+
+            (view_grid, view_mask, view_sizes), timings["tta_views"], timings["tta_views_compile"] = _run_stage(
+                ("tta_views",), tta_lib.flip_views, padded, mask, sizes)
+        else:
+            view_grid, view_mask, view_sizes = padded, mask, sizes
         forward_key = ("forward", *config[:2], self.stage == "rpn")  # rescore / refine share it
         outputs, timings["backbone_head"], timings["backbone_head_compile"] = _run_stage(
-            forward_key, self._forward, self.model.variables, padded, mask, sizes)
+            forward_key, self._forward, self.model.variables, view_grid, view_mask, view_sizes)
         (props, heat), timings["postprocess"], timings["postprocess_compile"] = _run_stage(
-            ("postprocess", config), self._post, outputs, mask, sizes)
+            ("postprocess", config), self._post, outputs, view_mask, view_sizes)
+        if self.tta != "none":
+            props, timings["fusion"], timings["fusion_compile"] = _run_stage(
+                ("fusion", self.fuse_iou), lambda d, m: tta_lib.fuse_views(d, m, self.fuse_iou), props, mask)
+            heat = heat[:1]
         valid = np.asarray(props["valid"][0])
         boxes = plan.boxes_to_input(np.asarray(props["boxes"][0])[valid])
         scores = np.asarray(props["scores"][0])[valid]

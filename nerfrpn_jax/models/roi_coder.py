@@ -32,33 +32,12 @@ NUM_DELTAS = 7  # (g_x, g_y, g_z, g_w, g_l, g_h, g_theta)
 _EPS = 1e-12
 
 
-def nearest_parameterisation(boxes, ref_theta):
-    """The same boxes re-parameterised with yaw nearest ``ref_theta`` (module doc).
-
-    Args:
-      boxes: (..., 7). ref_theta: (...) radians.
-
-    Returns:
-      (..., 7) boxes with ``theta - ref_theta`` in [-pi/4, pi/4) (w and l swapped where an odd
-      multiple of pi/2 was removed).
-    """
-    boxes = jnp.asarray(boxes)
-    diff = boxes[..., cv.THETA] - ref_theta
-    k = jnp.floor((diff + math.pi / 4) / (math.pi / 2))
-    odd = jnp.mod(k, 2) == 1
-    w = jnp.where(odd, boxes[..., cv.L], boxes[..., cv.W])
-    l = jnp.where(odd, boxes[..., cv.W], boxes[..., cv.L])
-    theta = ref_theta + diff - k * (math.pi / 2)
-    return jnp.concatenate([boxes[..., :cv.W], w[..., None], l[..., None],
-                            boxes[..., cv.H:cv.THETA], theta[..., None]], axis=-1)
-
-
 def encode(boxes, rois):
     """Deltas of ``boxes`` relative to ``rois``: (..., 7), (..., 7) -> (..., 7) (module doc).
 
     RoI sizes must be positive; box sizes are floored at 1e-12 before the log."""
     rois = jnp.asarray(rois)
-    boxes = nearest_parameterisation(boxes, rois[..., cv.THETA])
+    boxes = cv.nearest_parameterisation(boxes, rois[..., cv.THETA])
     c, s = jnp.cos(rois[..., cv.THETA]), jnp.sin(rois[..., cv.THETA])
     d = boxes[..., :3] - rois[..., :3]
     gx = (d[..., 0] * c + d[..., 1] * s) / rois[..., cv.W]

@@ -16,7 +16,8 @@
 6. decoding, top-k per level, rotated NMS and the ``post_nms_top_k`` best
    (`nerfrpn_jax.models.detector.proposals_from_outputs`); for a two-stage model at a
    second-stage ``stage`` (`nerfrpn_jax.models.two_stage.network_detections`) its RoIs, RoI
-   align, the second-stage head and its post-processing instead;
+   align, the second-stage head and its post-processing instead; with ``tta="flips"``
+   steps 5-6 run on four mirrored views and their boxes are fused (`nerfrpn_jax.models.tta`);
 7. boxes mapped back to voxels of ``plan.grid`` (centres and sizes over the resampling
    factor, theta unchanged).
 
@@ -41,6 +42,7 @@ import numpy as np
 
 from nerfrpn_jax.boxes import GridFrame
 from nerfrpn_jax.data.batching import padded_shape
+from nerfrpn_jax.models import tta as tta_lib
 from nerfrpn_jax.models import two_stage
 from nerfrpn_jax.models.detector import Detector
 from nerfrpn_jax.nerf import field as field_lib
@@ -121,7 +123,7 @@ def sample_for_detector(field_params, plan: SamplingPlan, alpha_offset=None):
 
 def field_to_proposals(field_params, variables, detector: Detector, plan: SamplingPlan, *,
                        top_k: int | None = None, extras: Callable | None = None, alpha_offset=None,
-                       stage: str = "auto") -> dict:
+                       stage: str = "auto", tta: str = "none", fuse_iou: float = tta_lib.DEFAULT_FUSE_IOU) -> dict:
     """Field parameters -> proposals (module doc), pure and traceable.
 
     Args:
@@ -134,6 +136,7 @@ def field_to_proposals(field_params, variables, detector: Detector, plan: Sampli
         padded mask, evaluated in the same graph (e.g. an objectness heatmap).
       alpha_offset: optional (W, L, H) added to the sampled alpha (`sample_for_detector`).
       stage: static inference path of a two-stage model (`two_stage.resolve_stage`).
+      tta, fuse_iou: static test-time augmentation ("none" or "flips", `nerfrpn_jax.models.tta`).
 
     Returns:
       dict: ``boxes`` (K, 7) voxels of ``plan.grid``, ``scores`` (K,) by descending score
@@ -144,7 +147,10 @@ def field_to_proposals(field_params, variables, detector: Detector, plan: Sampli
     """
     grid, padded, mask = sample_for_detector(field_params, plan, alpha_offset)
     sizes = jnp.asarray(plan.resampling.valid_size, jnp.float32)[None]
-    dets, outputs = two_stage.network_detections(detector, variables, padded, mask, sizes, stage)
+    if tta_lib.check_tta(tta) == "flips":
+        dets, outputs = tta_lib.tta_detections(detector, variables, padded, mask, sizes, stage, fuse_iou)
+    else:
+        dets, outputs = two_stage.network_detections(detector, variables, padded, mask, sizes, stage)
     props = jax.tree.map(lambda a: a[0], dets)
     k = props["scores"].shape[0] if top_k is None else min(int(top_k), props["scores"].shape[0])
     props = jax.tree.map(lambda a: a[:k], props)
@@ -159,16 +165,18 @@ _COMPILED: dict = {}
 
 
 def compile_proposals(detector: Detector, plan: SamplingPlan, *, top_k: int | None = None,
-                      extras: Callable | None = None, key=None, stage: str = "auto"):
+                      extras: Callable | None = None, key=None, stage: str = "auto", tta: str = "none",
+                      fuse_iou: float = tta_lib.DEFAULT_FUSE_IOU):
     """``jax.jit`` of `field_to_proposals` with the static parts bound:
     ``fn(field_params, variables) -> dict``. Cached per (detector configs, plan, top_k, key,
-    stage), so a second field of the same plan compiles nothing; ``key`` names ``extras``
-    (callables are not compared)."""
+    stage, tta, fuse_iou), so a second field of the same plan compiles nothing; ``key`` names
+    ``extras`` (callables are not compared)."""
     cache_key = (detector.config, getattr(detector, "second", None), plan, top_k,
-                 key if extras is not None else None, stage)
+                 key if extras is not None else None, stage, tta, fuse_iou)
     if cache_key not in _COMPILED:
         _COMPILED[cache_key] = jax.jit(
-            lambda p, v: field_to_proposals(p, v, detector, plan, top_k=top_k, extras=extras, stage=stage))
+            lambda p, v: field_to_proposals(p, v, detector, plan, top_k=top_k, extras=extras, stage=stage,
+                                            tta=tta, fuse_iou=fuse_iou))
     return _COMPILED[cache_key]
 
 

@@ -79,3 +79,26 @@ def test_a_two_stage_model_runs_in_one_graph_too(field, model, two_stage_model, 
         inference.ModelMethod(model, stage="refine")  # an RPN
     with pytest.raises(ValueError, match=r"stage must be one of auto, rpn, rescore, refine"):
         inference.ModelMethod(two_stage_model, stage="both")
+
+
+@pytest.mark.parametrize("which", ["rpn", "two_stage"])
+def test_flip_tta_runs_in_one_graph_and_matches_the_staged_path(which, field, model, two_stage_model,
+                                                                sampling_grid, directions):
+    """``tta="flips"``: the four mirrored views and their fusion are in the one executable too,
+    and give the staged path's boxes (views, network, post-processing and fusion as programs)."""
+    params, field_config = field
+    field_input = FieldInput("tiny", params, field_config, sampling_grid, np.asarray(directions))
+    method = inference.ModelMethod(model if which == "rpn" else two_stage_model, tta="flips")
+    assert method.describe()["tta"] == "flips"
+    with count_compiles() as compiles:
+        _, one = method.detect_field(field_input)
+    assert len(compiles) == 1
+    staged = method.detect(sources.sample_field(field_input))
+    assert {"tta_views", "fusion"} <= set(staged.timings)
+    assert len(one) == len(staged) > 0
+    np.testing.assert_allclose(one.scores, staged.scores, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(one.boxes, staged.boxes, rtol=1e-4, atol=1e-4)
+    plain = inference.ModelMethod(method.model, tta="none").detect(sources.sample_field(field_input))
+    assert not np.allclose(plain.scores[: len(one)], one.scores[: len(plain)])  # fused scores differ
+    with pytest.raises(ValueError, match=r"tta must be one of none, flips, found 'rot90'"):
+        inference.ModelMethod(model, tta="rot90")
