@@ -69,7 +69,7 @@ def base_config(preset: str = "front3d") -> ml_collections.ConfigDict:
         min_size=1e-3,  # voxels
         score_threshold=0.0,
         tta="none",  # test time only (nerfrpn detect / eval): "flips" fuses 4 mirrored views
-        tta_fuse_iou=0.3,  # IoU above which the views' boxes are fused (models/tta.py)
+        tta_fuse_iou=0.45,  # IoU above which the views' boxes are fused (models/tta.py)
     ))
 
     c.optim = ml_collections.ConfigDict(dict(

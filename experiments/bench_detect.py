@@ -1,13 +1,15 @@
 """Benchmark: detection time per scene by stage, and peak memory, on this CPU.
 
-    python experiments/bench_detect.py [--quick] [--out experiments/results/bench_detect.json]
+    python experiments/bench_detect.py [--quick] [--cases A,B] [--out experiments/results/bench_detect.json]
 
 Cases, each in its own process (so its peak RSS is its own), on a procedural 5 x 5 x 5 m
 room from `nerfrpn_jax.data.synth` (oracle grid, cubic: 64^3 or 160^3 voxels):
 
 * ``cpu_model_64`` / ``cpu_model_160``: the shipped CPU model (FCOS + VGG19 of
   configs/synth_fcos_tiny.py, trained at 64 voxels); its weights when it is installed,
-  else random weights (the run says which). A 160-voxel room is resampled to 64 first.
+  else random weights (the run says which), one view (``--tta none``). A 160-voxel room is
+  resampled to 64 first. ``cpu_model_tta_64``: the same with flip test-time augmentation
+  (four mirrored views as one batch, then box fusion: the shipped default).
 * ``paper_vgg19_fcos_160``: the paper's VGG19-FCOS (256 channels, 4 head convs, 3D-FRONT
   settings, 2500 proposals, NMS 0.1) on a 160-voxel room, random weights.
 * ``threshold_64`` / ``threshold_160``: the classical baseline on the same rooms (the
@@ -39,8 +41,8 @@ from nerfrpn_jax import files
 
 CONFIGS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs")
 
-CASES = ("sampling_64", "threshold_64", "cpu_model_64", "sampling_160", "threshold_160", "cpu_model_160",
-         "paper_vgg19_fcos_160")
+CASES = ("sampling_64", "threshold_64", "cpu_model_64", "cpu_model_tta_64", "sampling_160", "threshold_160",
+         "cpu_model_160", "paper_vgg19_fcos_160")
 QUICK_CASES = ("sampling_32", "threshold_32", "cpu_model_32")
 ROOM_SEED = 7
 ROOM_SIZE = (5.0, 5.0, 5.0)  # metres: a cubic grid, max_res^3 voxels like the paper's 160^3
@@ -75,7 +77,8 @@ def bench_model(case: str, repeats: int) -> dict:
             weights = f"shipped ({model.path})"
         except ShippedModelMissing:
             model = random_model(load_config(os.path.join(CONFIGS, "synth_fcos_tiny.py")))
-    method = inference.ModelMethod(model)
+    tta = "flips" if "_tta_" in case else "none"
+    method = inference.ModelMethod(model, tta=tta)
     item = room(max_res)
     first = method.detect(item)
     runs = [method.detect(item) for _ in range(repeats)]
@@ -83,6 +86,8 @@ def bench_model(case: str, repeats: int) -> dict:
     result = {
         "weights": weights,
         "config": str(model.config.get("name", "")),
+        "stage": method.stage,
+        "tta": tta,
         "grid": list(item.frame.resolution),
         "resampled": first.info["resampled_shape"],
         "padded": first.info["padded_shape"],
@@ -151,7 +156,7 @@ def run_case(case: str, repeats: int) -> dict:
 
 def _table(results: list[dict]) -> str:
     head = (f"{'case':22s} {'grid':>12s} {'sampling':>9s} {'resample':>9s} {'backbone+head':>14s} "
-            f"{'postproc':>9s} {'threshold':>10s} {'total s':>8s} {'compile s':>10s} {'peak RSS MB':>12s}")
+            f"{'postproc':>9s} {'fusion':>7s} {'threshold':>10s} {'total s':>8s} {'compile s':>10s} {'peak RSS MB':>12s}")
     lines = [head, "-" * len(head)]
     for r in results:
         if "error" in r:
@@ -161,7 +166,7 @@ def _table(results: list[dict]) -> str:
         cell = lambda k: f"{s[k]:.3f}" if k in s else "-"  # noqa: E731
         grid = "x".join(map(str, r["grid"]))
         lines.append(f"{r['case']:22s} {grid:>12s} {cell('sampling'):>9s} {cell('resample'):>9s} "
-                     f"{cell('backbone_head'):>14s} {cell('postprocess'):>9s} {cell('threshold'):>10s} "
+                     f"{cell('backbone_head'):>14s} {cell('postprocess'):>9s} {cell('fusion'):>7s} {cell('threshold'):>10s} "
                      f"{r['total_s']:8.3f} {sum(r['compile_s'].values()):10.1f} {r['peak_rss_mb']:12.0f}")
     return "\n".join(lines)
 
@@ -173,8 +178,15 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default=None,
                         help="JSON path (default experiments/results/bench_detect.json; "
                              "quick: bench_detect_quick.json)")
+    parser.add_argument("--cases", default=None, help=f"comma-separated subset of {', '.join(CASES)}")
     parser.add_argument("--case", default=None, help=argparse.SUPPRESS)  # one case, in a child process
     args = parser.parse_args(argv)
+    cases = QUICK_CASES if args.quick else CASES
+    if args.cases:
+        cases = tuple(args.cases.split(","))
+        unknown = sorted(set(cases) - set(CASES) - set(QUICK_CASES))
+        if unknown:
+            parser.error(f"--cases: unknown {', '.join(unknown)}; known: {', '.join(CASES)}")
     repeats = args.repeats or (1 if args.quick else 3)
     if args.case:
         print(json.dumps(run_case(args.case, repeats)))
@@ -186,7 +198,7 @@ def main(argv=None) -> int:
     load = os.getloadavg()
     print(f"load average {load[0]:.1f} on {os.cpu_count()} CPUs (timings are only comparable within one run)")
     results = []
-    for case in QUICK_CASES if args.quick else CASES:
+    for case in cases:
         print(f"running {case} ...", flush=True)
         command = [sys.executable, os.path.abspath(__file__), "--case", case, "--repeats", str(repeats)]
         proc = subprocess.run(command, capture_output=True, text=True)

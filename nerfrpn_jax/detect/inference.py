@@ -27,8 +27,9 @@ per shape, so compile time is reported apart from run time):
    resampling factor, theta unchanged).
 
 Test-time augmentation (``tta="flips"``, the default of a config whose ``postprocess.tta``
-says so, as the shipped model's does): steps 3-4 run on the four mirrored views of the
-padded grid as one batch (stage ``tta_views``) and stage ``fusion`` fuses their boxes
+says so, as the shipped model's does): step 3 runs on each of the four mirrored views of the
+padded grid (stage ``tta_views`` makes them), step 4 on the four together, and stage ``fusion``
+fuses their boxes
 (`nerfrpn_jax.models.tta`: weighted box fusion at ``postprocess.tta_fuse_iou``); the heatmap
 is the unmirrored view's.
 
@@ -250,8 +251,12 @@ class ModelMethod:
         else:
             view_grid, view_mask, view_sizes = padded, mask, sizes
         forward_key = ("forward", *config[:2], self.stage == "rpn")  # rescore / refine share it
-        outputs, timings["backbone_head"], timings["backbone_head_compile"] = _run_stage(
-            forward_key, self._forward, self.model.variables, view_grid, view_mask, view_sizes)
+        # One view at a time (`models.tta.tta_detections`): one compiled batch-1 program.
+        runs = [_run_stage(forward_key, self._forward, self.model.variables, view_grid[v:v + 1],
+                           view_mask[v:v + 1], view_sizes[v:v + 1]) for v in range(view_grid.shape[0])]
+        outputs = jax.tree.map(lambda *parts: jnp.concatenate(parts), *(r[0] for r in runs))
+        timings["backbone_head"] = sum(r[1] for r in runs)
+        timings["backbone_head_compile"] = sum(r[2] for r in runs)
         (props, heat), timings["postprocess"], timings["postprocess_compile"] = _run_stage(
             ("postprocess", config), self._post, outputs, view_mask, view_sizes)
         if self.tta != "none":

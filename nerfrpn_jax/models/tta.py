@@ -2,13 +2,13 @@
 
 With ``tta="flips"`` every scene of a padded batch is seen four times, as it is and mirrored
 in x, in y and in both (`FLIP_VIEWS`). A mirror reverses the REAL voxels of the axis (the
-first ``n`` of the padded grid, ``n`` from the mask: `two_stage.sizes_from_mask`), so each view is exactly the grid a
-mirrored scene file would give, zero padding after it. The four views run as one batch
-through the chosen inference path (`two_stage.network_detections`: the RPN or the second
-stage); each view's boxes are mirrored back (``x -> n - x``, ``theta -> -theta``, the inverse
-of `nerfrpn_jax.data.augment.flip_x` on the real extent) and all of them are fused per scene by
-`nerfrpn_jax.boxes.fusion.fuse_boxes_3d` at IoU ``fuse_iou``: boxes the views agree on are
-averaged, and a box only one view found keeps a quarter of its score.
+first ``n`` of the padded grid, ``n`` from the mask: `two_stage.sizes_from_mask`), so each
+view is exactly the grid a mirrored scene file would give, zero padding after it. The views
+go one after another through the chosen inference path (`two_stage.network_detections`: the
+RPN or the second stage); each view's boxes are mirrored back (``x -> n - x``, ``theta ->
+-theta``, the inverse of `nerfrpn_jax.data.augment.flip_x` on the real extent) and all of them
+are fused per scene by `nerfrpn_jax.boxes.fusion.fuse_boxes_3d` at IoU ``fuse_iou``: boxes the
+views agree on are averaged, and a box only one view found keeps a quarter of its score.
 
 Scores: the fused score (the mean score of a cluster times the fraction of views in it, at
 most 1). The other per-box fields (``levels``, ``roi_indices``, ``rpn_scores``, ``categories``,
@@ -29,7 +29,7 @@ from nerfrpn_jax.models import two_stage
 TTA_MODES = ("none", "flips")
 # (mirror x, mirror y) per view; view 0 is the scene as it is.
 FLIP_VIEWS = ((False, False), (True, False), (False, True), (True, True))
-DEFAULT_FUSE_IOU = 0.3
+DEFAULT_FUSE_IOU = 0.45  # chosen on validation rooms (README, "Test-time augmentation")
 
 
 def check_tta(tta: str) -> str:
@@ -118,11 +118,17 @@ def fuse_views(dets: dict, mask, fuse_iou: float) -> dict:
 
 def tta_detections(detector, variables, grid, mask, sizes, stage: str = "auto",
                    fuse_iou: float = DEFAULT_FUSE_IOU):
-    """`two_stage.network_detections` with flip test-time augmentation (module doc).
+    """`two_stage.network_detections` with flip test-time augmentation (module doc). The views
+    run one after another (`jax.lax.map`, batch B each): on the CPU a batch of four costs ~5x
+    one scene, four batches of one ~3.8x.
 
     Returns (detections, rpn_outputs): the fused (B, K, ...) detections and the RPN head's raw
     outputs of the unmirrored views (batch B)."""
-    view_grid, view_mask, view_sizes = flip_views(grid, mask, sizes)
-    dets, outputs = two_stage.network_detections(detector, variables, view_grid, view_mask, view_sizes, stage)
-    first = jax.tree.map(lambda a: a[:: len(FLIP_VIEWS)], outputs)
-    return fuse_views(dets, mask, fuse_iou), first
+    views = len(FLIP_VIEWS)
+    view_major = lambda a: jnp.swapaxes(a.reshape((-1, views) + a.shape[1:]), 0, 1)  # noqa: E731
+    scene_major = lambda a: jnp.swapaxes(a, 0, 1).reshape((-1,) + a.shape[2:])  # noqa: E731
+    per_view = jax.tree.map(view_major, flip_views(grid, mask, sizes))
+    dets, outputs = jax.lax.map(
+        lambda v: two_stage.network_detections(detector, variables, *v, stage), per_view)
+    first = jax.tree.map(lambda a: a[0], outputs)
+    return fuse_views(jax.tree.map(scene_major, dets), mask, fuse_iou), first

@@ -1,8 +1,8 @@
 """The shipped model (nerfrpn_jax/assets/shipped/) loads and finds the objects of procedural
 rooms it has not seen: oracle grids with NeRF-like corruption, and clean rooms standing turned
 in the grid (`--room-yaw uniform`), whose rotated boxes test its yaw. It is two-stage: the RPN
-alone (``stage="rpn"``) and the default path (its second stage refining, scoring and naming
-the RPN's boxes) are both checked."""
+alone (``stage="rpn"``, one view) and the default path (its second stage refining, scoring and
+naming the RPN's boxes, on four mirrored views fused) are both checked."""
 
 import numpy as np
 import pytest
@@ -51,25 +51,26 @@ def _run(method, rooms):
 def test_shipped_rpn_detects_unseen_rooms(shipped):
     assert shipped.shipped and shipped.trained_max_res == 64
     assert shipped.detector.config.head == "fcos" and shipped.detector.config.nms_iou == 0.3
-    metrics, rotated, _ = _run(inference.ModelMethod(shipped, stage="rpn"), _rooms())
+    metrics, rotated, _ = _run(inference.ModelMethod(shipped, stage="rpn", tta="none"), _rooms())
     # On these five rooms (64 boxes, 22 of them more than 10 deg off the axes) the shipped RPN
-    # gives recall@0.25 0.906 (58 / 64), AP@0.25 0.793, recall@0.5 0.609 (39 / 64), AP@0.5
-    # 0.529, and on the rotated boxes a median yaw error of 6.4 deg with recall@0.5 0.364
-    # (8 / 22) (CPU; the previous model: 0.891 / 0.778 / 0.609 / 0.467, 20.1 deg, 0.273).
-    # The thresholds sit a few boxes under; a model that proposes axis-aligned boxes fails the
-    # yaw check, a broken checkpoint, padding or density path fails them all.
-    assert metrics["recall_25"] >= 0.85, metrics
-    assert metrics["ap_25"] >= 0.72, metrics
-    assert metrics["recall_50"] >= 0.53, metrics
-    assert metrics["ap_50"] >= 0.45, metrics
+    # alone, one view, gives recall@0.25 0.922 (59 / 64), AP@0.25 0.811, recall@0.5 0.641
+    # (41 / 64), AP@0.5 0.532, and on the rotated boxes a median yaw error of 5.9 deg with
+    # recall@0.5 0.318 (7 / 22) (CPU; the model before the yaw work: 0.891 / 0.778 / 0.609 /
+    # 0.467, 20.1 deg, 0.273). The thresholds sit a few boxes under; a model that proposes
+    # axis-aligned boxes fails the yaw check, a broken checkpoint, padding or density path
+    # fails them all.
+    assert metrics["recall_25"] >= 0.86, metrics
+    assert metrics["ap_25"] >= 0.74, metrics
+    assert metrics["recall_50"] >= 0.56, metrics
+    assert metrics["ap_50"] >= 0.46, metrics
     assert rotated["boxes"] == 22, rotated
     assert rotated["median_yaw_error_deg"] <= 10.0, rotated
-    assert rotated["recall_50"] >= 0.3, rotated
+    assert rotated["recall_50"] >= 0.25, rotated
 
 
-def test_shipped_second_stage_refines_and_names_the_objects(shipped):
+def test_shipped_default_path_refines_fuses_and_names_the_objects(shipped):
     method = inference.ModelMethod(shipped)
-    assert method.stage == "refine" and method.categories == tuple(CATEGORIES)
+    assert method.stage == "refine" and method.tta == "flips" and method.categories == tuple(CATEGORIES)
     metrics, rotated, named = _run(method, _rooms())
     correct = matched = 0
     for props, scene in named:
@@ -80,13 +81,17 @@ def test_shipped_second_stage_refines_and_names_the_objects(shipped):
             if len(hits):  # the best-scored detection on this GT box
                 matched += 1
                 correct += props.categories[hits[0]] == gt_category
-    # On the same five rooms the refined boxes give recall@0.25 0.828 (53 / 64), AP@0.25 0.809,
-    # recall@0.5 0.609, AP@0.5 0.570 (the RPN alone: 0.529), and the best-scored detection on
-    # each found GT box names its category right 48 times in 53 (CPU). Margins of a few boxes;
-    # a second stage that does not refine or rank (AP@0.5 at the RPN's) or names at random
-    # (1 in 15) fails.
-    assert metrics["recall_25"] >= 0.78, metrics
-    assert metrics["ap_25"] >= 0.75, metrics
-    assert metrics["ap_50"] >= 0.545, metrics
-    assert correct / matched >= 0.8, (correct, matched)
+    # On the same five rooms the default path (second stage refining, four mirrored views
+    # fused) gives recall@0.25 0.953 (61 / 64), AP@0.25 0.913, recall@0.5 0.797 (51 / 64),
+    # AP@0.5 0.762 (one view: 0.589; the RPN alone: 0.532), rotated boxes 5.8 deg and
+    # recall@0.5 0.59 (13 / 22), and the best-scored detection on each found GT box names its
+    # category right 55 times in 61 (CPU). Margins of a few boxes; a second stage that does
+    # not refine, a fusion that does not help (AP@0.5 at one view's) or categories at random
+    # (1 in 15) fail.
+    assert metrics["recall_25"] >= 0.89, metrics
+    assert metrics["ap_25"] >= 0.85, metrics
+    assert metrics["recall_50"] >= 0.72, metrics
+    assert metrics["ap_50"] >= 0.70, metrics
+    assert correct / matched >= 0.82, (correct, matched)
     assert rotated["median_yaw_error_deg"] <= 10.0, rotated
+    assert rotated["recall_50"] >= 0.45, rotated
