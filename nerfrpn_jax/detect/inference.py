@@ -29,9 +29,8 @@ per shape, so compile time is reported apart from run time):
 Test-time augmentation (``tta="flips"``, the default of a config whose ``postprocess.tta``
 says so, as the shipped model's does): step 3 runs on each of the four mirrored views of the
 padded grid (stage ``tta_views`` makes them), step 4 on the four together, and stage ``fusion``
-fuses their boxes
-(`nerfrpn_jax.models.tta`: weighted box fusion at ``postprocess.tta_fuse_iou``); the heatmap
-is the unmirrored view's.
+fuses their boxes (`nerfrpn_jax.models.tta`: weighted box fusion at ``postprocess.tta_fuse_iou``);
+the heatmap is the unmirrored view's.
 
 Two-stage models (`nerfrpn_jax.models.two_stage.TwoStageDetector`): ``stage`` picks the path.
 ``"rpn"`` runs the RPN alone (steps 3-4 as above, the RPN's own post-processing); ``"refine"``

@@ -107,9 +107,11 @@ def fuse_views(dets: dict, mask, fuse_iou: float) -> dict:
         fused = fuse_boxes_3d(boxes, jnp.where(valid, d["scores"].reshape(-1), -jnp.inf), fuse_iou, k,
                               num_views=views, valid=valid)
         ok = fused["valid"]
-        out = {name: jnp.where(ok.reshape((-1,) + (1,) * (a.ndim - 2)), a.reshape((-1,) + a.shape[2:])[fused["indices"]],
-                               jnp.zeros((), a.dtype))
-               for name, a in d.items() if name not in ("boxes", "scores", "valid")}
+        out = {}
+        for name, a in d.items():
+            if name not in ("boxes", "scores", "valid"):  # the cluster keeper's value
+                kept = a.reshape((-1,) + a.shape[2:])[fused["indices"]]
+                out[name] = jnp.where(ok.reshape((-1,) + (1,) * (kept.ndim - 1)), kept, jnp.zeros((), a.dtype))
         return {**out, "boxes": fused["boxes"], "scores": fused["scores"], "valid": ok,
                 "num_fused": fused["counts"]}
 
