@@ -9,7 +9,7 @@ room from `nerfrpn_jax.data.synth` (oracle grid, cubic: 64^3 or 160^3 voxels):
   configs/synth_fcos_tiny.py, trained at 64 voxels); its weights when it is installed,
   else random weights (the run says which), one view (``--tta none``). A 160-voxel room is
   resampled to 64 first. ``cpu_model_tta_64``: the same with flip test-time augmentation
-  (four mirrored views as one batch, then box fusion: the shipped default).
+  (four mirrored views, one after another, then box fusion: the shipped default).
 * ``paper_vgg19_fcos_160``: the paper's VGG19-FCOS (256 channels, 4 head convs, 3D-FRONT
   settings, 2500 proposals, NMS 0.1) on a 160-voxel room, random weights.
 * ``threshold_64`` / ``threshold_160``: the classical baseline on the same rooms (the

@@ -253,7 +253,8 @@ class ModelMethod:
         # One view at a time (`models.tta.tta_detections`): one compiled batch-1 program.
         runs = [_run_stage(forward_key, self._forward, self.model.variables, view_grid[v:v + 1],
                            view_mask[v:v + 1], view_sizes[v:v + 1]) for v in range(view_grid.shape[0])]
-        outputs = jax.tree.map(lambda *parts: jnp.concatenate(parts), *(r[0] for r in runs))
+        outputs = runs[0][0] if len(runs) == 1 else jax.tree.map(
+            lambda *parts: jnp.concatenate(parts), *(r[0] for r in runs))
         timings["backbone_head"] = sum(r[1] for r in runs)
         timings["backbone_head_compile"] = sum(r[2] for r in runs)
         (props, heat), timings["postprocess"], timings["postprocess_compile"] = _run_stage(

@@ -121,8 +121,7 @@ def fuse_views(dets: dict, mask, fuse_iou: float) -> dict:
 def tta_detections(detector, variables, grid, mask, sizes, stage: str = "auto",
                    fuse_iou: float = DEFAULT_FUSE_IOU):
     """`two_stage.network_detections` with flip test-time augmentation (module doc). The views
-    run one after another (`jax.lax.map`, batch B each): on the CPU a batch of four costs ~5x
-    one scene, four batches of one ~3.8x.
+    run one after another (`jax.lax.map`, batch B each), as the staged path runs them.
 
     Returns (detections, rpn_outputs): the fused (B, K, ...) detections and the RPN head's raw
     outputs of the unmirrored views (batch B)."""
