@@ -16,6 +16,12 @@
    than 10 deg from the axes): which corner the predictions sit next to, which corner's side the
    targets lie on, the yaw error of the boxes decoded at the positives, and that error by
    footprint aspect (min(w, l) / max(w, l)).
+3. Per object (same rooms): the median yaw of the boxes decoded at its positives, its error
+   against the object's own yaw and against the room's axes (the grid's axes turned by
+   ``--rotate-deg``), for the objects that stand off the room's axes (> 10 deg: what
+   ``--yaw-mix free`` / ``scattered`` stands freely) and those along them. A detector that reads
+   the yaw off the walls puts the first group near the room's axes, not near their own yaw.
+   ``--split all`` takes every scene of the split file (e.g. a validation root made for this).
 """
 
 from __future__ import annotations
@@ -81,14 +87,18 @@ def landscape() -> list[dict]:
     return rows
 
 
-def model_offsets(data_root, split_file, checkpoint, num_scenes, rotate_deg: float = 0.0) -> dict:
+def model_offsets(data_root, split_file, checkpoint, num_scenes, rotate_deg: float = 0.0,
+                  split_name: str = "test") -> dict:
     model = load_model(checkpoint)
     det = model.detector
     apply = jax.jit(lambda v, g: det.apply(v, g, False))
-    rows = []
-    for name in layout.load_split(split_file)["test"][:num_scenes]:
+    rows, objects = [], []
+    split = layout.load_split(split_file)
+    names = sorted(n for part in split.values() for n in part) if split_name == "all" else split[split_name]
+    for name in names[:num_scenes]:
         batch = batching.pad_batch([layout.load_scene(data_root, name)], square_xy=True)
         grid, boxes, box_mask = batch.grid, batch.boxes, batch.box_mask
+        off_room_axes = yaw_error_deg(np.asarray(boxes[0])[:, 6], 0.0) > 10
         if rotate_deg:
             # the grid turned exactly (trilinear), its boxes with it; boxes leaving it are dropped
             g, b = augment.rotate_scale(grid[0], boxes[0], box_mask[0], math.radians(rotate_deg), 1.0)
@@ -108,10 +118,17 @@ def model_offsets(data_root, split_file, checkpoint, num_scenes, rotate_deg: flo
         rows.append(np.column_stack([
             yaw_error_deg(gt[:, 6], 0.0), np.asarray(box[0])[pos, 6:], np.asarray(t["box"][0])[pos, 6:],
             yaw_error_deg(decoded[:, 6], gt[:, 6]), aspect]))
+        matched = np.asarray(t["matched"][0])[pos]
+        for j in np.unique(matched):
+            sel, b = matched == j, np.asarray(boxes[0])[j]
+            objects.append((off_room_axes[j], np.median(yaw_error_deg(decoded[sel, 6], b[6])),
+                            np.median(yaw_error_deg(decoded[sel, 6], math.radians(rotate_deg))),
+                            max(b[3], b[4]) / max(min(b[3], b[4]), 1e-9)))
     r = np.concatenate(rows)
     near_a_pred = np.abs(r[:, 1:3] - CORNER_A).sum(1) < np.abs(r[:, 1:3] - CORNER_B).sum(1)
     near_a_tgt = np.abs(r[:, 3:5] - CORNER_A).sum(1) < np.abs(r[:, 3:5] - CORNER_B).sum(1)
-    out = {"checkpoint": checkpoint or "shipped", "scenes": num_scenes, "rotate_deg": rotate_deg,
+    out = {"checkpoint": checkpoint or "shipped", "scenes": min(num_scenes, len(names)), "split": split_name,
+           "rotate_deg": rotate_deg,
            "offset_correlation_alpha_beta": [float(np.corrcoef(r[:, 1 + i], r[:, 3 + i])[0, 1]) for i in (0, 1)],
            "median_yaw_err_deg_at_positives": float(np.median(r[:, 5]))}
     for name, sel in (("axis_aligned", r[:, 0] <= 10), ("rotated", r[:, 0] > 10)):
@@ -130,6 +147,18 @@ def model_offsets(data_root, split_file, checkpoint, num_scenes, rotate_deg: flo
                 for lo, hi in ((0.0, 0.6), (0.6, 0.85), (0.85, 1.01))},
             "fraction_aspect_over_0.85": float((x[:, 6] >= 0.85).mean()),
         }
+    o = np.asarray(objects, np.float64).reshape(-1, 4)
+    out["per_object"] = {}
+    for name, sel in (("off_room_axes", o[:, 0] > 0), ("along_room_axes", o[:, 0] == 0)):
+        x, long = o[sel], o[sel][:, 3] >= 1.2
+        out["per_object"][name] = {
+            "objects": int(sel.sum()),
+            "median_yaw_err_deg_vs_own_yaw": float(np.median(x[:, 1])) if len(x) else None,
+            "median_yaw_err_deg_vs_room_axes": float(np.median(x[:, 2])) if len(x) else None,
+            "elongated_objects": int(long.sum()),
+            "elongated_median_yaw_err_deg_vs_own_yaw": float(np.median(x[long, 1])) if long.any() else None,
+            "elongated_median_yaw_err_deg_vs_room_axes": float(np.median(x[long, 2])) if long.any() else None,
+        }
     return out
 
 
@@ -139,6 +168,8 @@ def main(argv=None) -> int:
     parser.add_argument("--split-file", required=True)
     parser.add_argument("--checkpoint", default=None)
     parser.add_argument("--scenes", type=int, default=12)
+    parser.add_argument("--split", default="test", choices=("train", "val", "test", "all"),
+                        help="the split file's part the rooms come from (all: every scene)")
     parser.add_argument("--rotate-deg", type=float, default=0.0,
                         help="turn every test grid (and its boxes) by this angle first (part 2)")
     parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results",
@@ -150,11 +181,13 @@ def main(argv=None) -> int:
         err = [r[f"descent_from_{c}_weight{w}_yaw_err_deg"] for w in (0, 1) for c in "AB"]
         print(f"{r['w']:>4.0f} x {r['l']:<3.0f} {r['yaw_deg']:>4d} | {err[0]:6.1f} {err[1]:6.1f} | "
               f"{err[2]:6.1f} {err[3]:6.1f}")
-    model = model_offsets(args.data_root, args.split_file, args.checkpoint, args.scenes, args.rotate_deg)
+    model = model_offsets(args.data_root, args.split_file, args.checkpoint, args.scenes, args.rotate_deg, args.split)
     print("offset correlation (alpha, beta):", model["offset_correlation_alpha_beta"],
           "median yaw error at positives:", model["median_yaw_err_deg_at_positives"])
     for name in ("axis_aligned", "rotated"):
         print(name, model[name])
+    for name, row in model["per_object"].items():
+        print(name, row)
     files.write_json(args.out, {"landscape": rows, "model": model})
     print(f"wrote {args.out}")
     return 0

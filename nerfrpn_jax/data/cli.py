@@ -1,7 +1,7 @@
 """`nerfrpn data ...`: make the synthetic dataset, validate a dataset on disk, merge datasets.
 
   nerfrpn data synth --out OUT --num-scenes N --seed S --max-res R [--images] [--preview] [--corrupt SPEC]
-      [--room-yaw SPEC] [--shell box|varied] [--yaw-mix walls|free]
+      [--room-yaw SPEC] [--shell box|varied] [--yaw-mix walls|free|scattered]
   nerfrpn data validate --data-root DIR --split-file F [--density MODE] [--json]
   nerfrpn data merge --out OUT --source DIR[,prefix=P][,split=S][,repeat=K] [--source ...] [--copy]
   nerfrpn data build --out ROOT --num-scenes N --seed S [--max-res R] [--stop-after STAGE] [multi-process
@@ -70,9 +70,10 @@ def register(subparsers) -> None:
              "the room L-shaped, pillars; never labelled)",
     )
     synth.add_argument(
-        "--yaw-mix", default="walls", metavar="{walls,free}",
+        "--yaw-mix", default="walls", metavar="{walls,free,scattered}",
         help="objects stood freely in the room (tables, sofas, ottomans, ...): 'walls' (along the walls half of "
-             "the time, default) or 'free' (a uniform yaw each)",
+             "the time, default), 'free' (a uniform yaw each) or 'scattered' (every object, wall furniture too, "
+             "stood freely at a uniform yaw)",
     )
     synth.add_argument("--views-general", type=argtypes.positive_int, default=100, help="general views per room (default 100)")
     synth.add_argument(

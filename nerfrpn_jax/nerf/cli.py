@@ -185,7 +185,7 @@ def _register_build(sub) -> None:
     # --shell and --yaw-mix are checked by SynthConfig (one line, exit 2)
     build.add_argument("--shell", default="box", metavar="{box,varied}",
                        help="the room shell, as `data synth --shell` (default box)")
-    build.add_argument("--yaw-mix", default="walls", metavar="{walls,free}",
+    build.add_argument("--yaw-mix", default="walls", metavar="{walls,free,scattered}",
                        help="yaws of the objects stood freely, as `data synth --yaw-mix` (default walls)")
     build.add_argument("--steps", type=int, default=None, help="NeRF training steps (default: TrainConfig's)")
     build.add_argument("--scenes-per-step", type=int, default=4, help="scenes per device in one step (K)")

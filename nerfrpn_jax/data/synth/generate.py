@@ -50,8 +50,9 @@ class SynthConfig:
         grid axes), "uniform" (a yaw per room, U[-45, 45) degrees), or a fixed angle in degrees.
       shell: "box" (four plain walls) or "varied" (a filled corner and pillars:
         `nerfrpn_jax.data.synth.room.add_structures`).
-      yaw_mix: "walls" (objects stood freely in the room follow the walls half of the time)
-        or "free" (a uniform yaw for each of them).
+      yaw_mix: "walls" (objects stood freely in the room follow the walls half of the time),
+        "free" (a uniform yaw for each of them) or "scattered" (every object stood freely at
+        a uniform yaw, wall furniture too).
       views: image options.
     """
 

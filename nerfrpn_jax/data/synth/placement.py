@@ -98,11 +98,12 @@ class Layout:
     """Mutable placement state of one room: labelled objects, clutter parts."""
 
     def __init__(self, room: Room, rng: np.random.Generator, max_objects: int = MAX_OBJECTS,
-                 axes_yaw: float = 0.0, free_yaw: bool = False):
+                 axes_yaw: float = 0.0, free_yaw: bool = False, scatter: bool = False):
         self.room = room
         self.rng = rng
         self.axes_yaw = float(axes_yaw)  # `PlacedObject.axes_yaw` of every object placed
-        self.free_yaw = bool(free_yaw)  # `free` ignores its aligned_p: every yaw uniform
+        self.free_yaw = bool(free_yaw or scatter)  # `free` ignores its aligned_p: every yaw uniform
+        self.scatter = bool(scatter)  # `against_wall` stands the object freely instead
         self.max_objects = max_objects
         self.objects: list[PlacedObject] = []
         self.clutter: list[Part] = []
@@ -139,7 +140,10 @@ class Layout:
 
     def against_wall(self, furniture: fur.Furniture, wall: int | None = None, tries: int = 40,
                      tilt_p: float = 0.25) -> PlacedObject | None:
-        """Backs the object onto a wall (its front faces the room), anywhere along it."""
+        """Backs the object onto a wall (its front faces the room), anywhere along it; in a
+        scattering layout (``scatter``) stands it freely at a uniform yaw instead (`free`)."""
+        if self.scatter:
+            return self.free(furniture, tries=tries)
         lengths = np.array([w.length for w in self.walls])
         hw, hl = half_xy(furniture)
         for _ in range(tries):

@@ -24,7 +24,7 @@ from nerfrpn_jax.data.synth.placement import (
 from nerfrpn_jax.data.synth.room import Room
 
 
-YAW_MIXES = ("walls", "free")  # `SynthConfig.yaw_mix`: `lay_out`'s free_yaw off / on
+YAW_MIXES = ("walls", "free", "scattered")  # `SynthConfig.yaw_mix`: `lay_out`'s ``yaw_mix``
 
 
 def _touch_gap(rng: np.random.Generator) -> float:
@@ -253,13 +253,17 @@ _FILLERS = (
 
 
 def lay_out(room: Room, rng: np.random.Generator, room_type: str | None = None,
-            target: int | None = None, axes_yaw: float = 0.0, free_yaw: bool = False) -> tuple[str, Layout]:
+            target: int | None = None, axes_yaw: float = 0.0, yaw_mix: str = "walls") -> tuple[str, Layout]:
     """Places 4..20 labelled objects and their clutter. Returns (room type, layout).
 
     ``axes_yaw``: the world axes' yaw in the room frame (minus the turn the room will get), in
-    which round objects are boxed and collide (`placement.PlacedObject.axes_yaw`). ``free_yaw``:
-    objects stood freely in the room (`Layout.free`: tables, sofas, ottomans, ... and what is
-    placed beside them) take a uniform yaw instead of following the walls half of the time.
+    which round objects are boxed and collide (`placement.PlacedObject.axes_yaw`). ``yaw_mix``
+    (one of `YAW_MIXES`): "walls", objects stood freely in the room (`Layout.free`: tables,
+    sofas, ottomans, ... and what is placed beside them) follow the walls half of the time;
+    "free", they take a uniform yaw; "scattered", every object, those that would stand
+    against a wall too (beds, wardrobes, shelves), is stood freely at a uniform yaw: rooms
+    no one furnishes, made so that an object's yaw says nothing about the walls' (training
+    data that keeps a detector from reading the yaw off the room).
 
     Raises:
       RuntimeError: if fewer than `MIN_OBJECTS` fit after the fillers (rooms are >= 3 m wide,
@@ -272,7 +276,10 @@ def lay_out(room: Room, rng: np.random.Generator, room_type: str | None = None,
     area = float(room.size[0] * room.size[1])
     if target is None:
         target = int(np.clip(round(area * rng.uniform(0.28, 0.5)), MIN_OBJECTS, MAX_OBJECTS))
-    lay = Layout(room, rng, max_objects=MAX_OBJECTS, axes_yaw=axes_yaw, free_yaw=free_yaw)
+    if yaw_mix not in YAW_MIXES:
+        raise ValueError(f"lay_out: yaw_mix must be one of {', '.join(YAW_MIXES)}, found {yaw_mix!r}")
+    lay = Layout(room, rng, max_objects=MAX_OBJECTS, axes_yaw=axes_yaw, free_yaw=yaw_mix != "walls",
+                 scatter=yaw_mix == "scattered")
     first, others = ROOM_TYPES[room_type]
     first(lay)
     used: set[str] = set()

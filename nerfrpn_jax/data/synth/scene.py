@@ -121,8 +121,9 @@ def generate_scene(
       corrupt: corruption spec (see `corruption.parse_corruption`), None for the clean oracle.
       room_yaw: radians CCW about +z by which the room stands turned in the world (module doc).
       shell: "box" (four plain walls) or "varied" (`room.add_structures`).
-      yaw_mix: "walls" (objects stood freely follow the walls half of the time) or "free"
-        (they take a uniform yaw: `recipes.lay_out`'s ``free_yaw``).
+      yaw_mix: "walls" (objects stood freely follow the walls half of the time), "free"
+        (they take a uniform yaw) or "scattered" (every object is stood freely at a uniform
+        yaw): `recipes.lay_out`'s ``yaw_mix``.
       supersample: sub-samples per axis for the occupancy of round parts.
     """
     seed = int(seed)
@@ -137,7 +138,7 @@ def generate_scene(
     room = make_room(layout_rng, room_size, has_ceiling)
     if shell == "varied":
         room = add_structures(room, np.random.default_rng(np.random.SeedSequence([seed, 0x5348454C])))
-    room_type, lay = lay_out(room, layout_rng, room_type, axes_yaw=-room_yaw, free_yaw=yaw_mix == "free")
+    room_type, lay = lay_out(room, layout_rng, room_type, axes_yaw=-room_yaw, yaw_mix=yaw_mix)
     objects, clutter = list(lay.objects), list(lay.clutter)
     if room_yaw != 0.0:
         room = room.turned(room_yaw)

@@ -339,6 +339,27 @@ def test_free_yaw_mix_turns_the_objects_stood_away_from_the_walls():
         generate_scene(3, 16, yaw_mix="random")
 
 
+def test_scattered_yaw_mix_stands_wall_furniture_freely():
+    """yaw_mix "scattered": nothing stands against a wall, and the furniture that would (beds,
+    wardrobes, shelves, cabinets, desks, sofas, tv stands) mostly stands off the axes, where
+    "free" leaves it along the walls (12 seeds: 42 of 56 against 0 of 65)."""
+    from nerfrpn_jax.boxes.convention import yaw_from_axis
+
+    wall_kinds = {"bed", "wardrobe", "bookshelf", "cabinet", "desk", "sofa", "tv_stand"}
+    off = {}
+    for mix in ("free", "scattered"):
+        rows = []
+        for seed in range(12):
+            scene = generate_scene(seed, 16, yaw_mix=mix)
+            if mix == "scattered":
+                assert all(o.wall < 0 for o in scene.objects), seed
+            rows += [np.degrees(yaw_from_axis(np.float64(b[6]))) > 10
+                     for c, b in zip(scene.categories, scene.boxes_world) if c in wall_kinds]
+        assert len(rows) >= 20, (mix, len(rows))
+        off[mix] = np.mean(rows)
+    assert off["free"] < 0.1 and off["scattered"] > 0.6, off
+
+
 def test_room_options():
     s = generate_scene(3, 24, room_size=(4.0, 3.0, 2.6), room_type="bedroom", has_ceiling=False)
     assert s.room_type == "bedroom" and "bed" in s.categories
