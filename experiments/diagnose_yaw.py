@@ -37,6 +37,7 @@ import numpy as np
 
 from nerfrpn_jax import files
 from nerfrpn_jax.data import augment, batching, layout
+from nerfrpn_jax.evaluation.yaw import ELONGATED, ROTATED_DEG, axis_distance_deg
 from nerfrpn_jax.train.trained_model import load_model
 from nerfrpn_jax.models import detector as dt
 from nerfrpn_jax.models import fcos_head, fcos_targets, losses
@@ -98,7 +99,7 @@ def model_offsets(data_root, split_file, checkpoint, num_scenes, rotate_deg: flo
     for name in names[:num_scenes]:
         batch = batching.pad_batch([layout.load_scene(data_root, name)], square_xy=True)
         grid, boxes, box_mask = batch.grid, batch.boxes, batch.box_mask
-        off_room_axes = yaw_error_deg(np.asarray(boxes[0])[:, 6], 0.0) > 10
+        off_room_axes = axis_distance_deg(np.asarray(boxes[0])[:, 6]) > ROTATED_DEG
         if rotate_deg:
             # the grid turned exactly (trilinear), its boxes with it; boxes leaving it are dropped
             g, b = augment.rotate_scale(grid[0], boxes[0], box_mask[0], math.radians(rotate_deg), 1.0)
@@ -150,7 +151,8 @@ def model_offsets(data_root, split_file, checkpoint, num_scenes, rotate_deg: flo
     o = np.asarray(objects, np.float64).reshape(-1, 4)
     out["per_object"] = {}
     for name, sel in (("off_room_axes", o[:, 0] > 0), ("along_room_axes", o[:, 0] == 0)):
-        x, long = o[sel], o[sel][:, 3] >= 1.2
+        x = o[sel]
+        long = x[:, 3] >= ELONGATED
         out["per_object"][name] = {
             "objects": int(sel.sum()),
             "median_yaw_err_deg_vs_own_yaw": float(np.median(x[:, 1])) if len(x) else None,
