@@ -6,7 +6,8 @@ x1.2, max-pooled to 3^3 from the FPN level the RoI's size selects, optional 2 x 
 256 sampled RoIs per scene with foreground fraction 0.5 and foreground IoU >= 0.25, lambda = 5;
 at test time score >= 0.5 then NMS 0.1; fine-tuning with AdamW lr 1e-4, weight decay 1e-4.
 Beyond the paper: ``categories`` (K names; ids 1..K, background 0) add a K + 1-way output;
-``roi_geometry`` (`nerfrpn_jax.models.rcnn_head.RCNNHead`) is off here.
+``roi_geometry`` and ``grid_width`` (`nerfrpn_jax.models.rcnn_head.RCNNHead`) and ``jitter_gt``
+(`nerfrpn_jax.models.rcnn_targets`) are off here.
 """
 
 import ml_collections
@@ -26,10 +27,15 @@ def rcnn_config(categories=()) -> ml_collections.ConfigDict:
         head_convs=2,  # 0 or 2 x (conv 3^3 + ReLU)
         conv_width=256,
         roi_geometry=False,  # beyond the paper: the RoI's log sizes beside its pooled features
+        grid_width=0,  # beyond the paper: > 0 adds a branch on the input grid sampled in each RoI
+        grid_pool_size=8,  # its bins per axis
+        grid_enlarge=1.5,  # its RoI enlargement
         categories=tuple(categories),  # the fixed vocabulary, ids 1..K
         fg_iou=0.25,
         num_samples=256,
         positive_fraction=0.5,
+        jitter_gt=0,  # beyond the paper: jittered copies of each GT appended to the RoIs
+        jitter_yaw_deg=45.0,  # their yaw perturbation, up to +-this
         box_weight=5.0,  # lambda
         category_weight=1.0,
         score_threshold=0.5,  # test time

@@ -6,8 +6,10 @@ shipped config's RoI NMS 0.3), with the synthetic rooms' 15 categories:
 
 Starts from the shipped checkpoint (``train.init_from="shipped"``: the shipped two-stage model,
 whose second stage was trained from its RPN with this config) with the RPN frozen; 300 RoIs
-(the shipped RPN's top-k), 128 sampled per scene, a 2-conv head of width 64 and (beyond the
-paper) the RoI's log sizes beside its flattened features. The optimizer is the
+(the shipped RPN's top-k), 128 sampled per scene, a 2-conv head of width 64 and, beyond the
+paper, the RoI's log sizes beside its flattened features, a 16-channel branch on the input grid
+sampled in each RoI (``rcnn.grid_width``) and two jittered copies of every GT box among the
+training RoIs (``rcnn.jitter_gt``; README, "Second stage"). The optimizer is the
 paper's AdamW with weight decay 1e-4, but a peak lr of 5e-4 (one-cycle): the CPU run is ~1,000
 steps, not the paper's fine-tuning epochs.
 """
@@ -27,6 +29,8 @@ def get_config():
     c.rcnn.num_samples = 128
     c.rcnn.conv_width = 64
     c.rcnn.roi_geometry = True
+    c.rcnn.grid_width = 16
+    c.rcnn.jitter_gt = 2
     c.train.init_from = "shipped"
     c.train.num_steps = 1000
     c.train.checkpoint_every_steps = 50

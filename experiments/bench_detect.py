@@ -1,13 +1,15 @@
 """Benchmark: detection time per scene by stage, and peak memory, on this CPU.
 
-    python experiments/bench_detect.py [--quick] [--cases A,B] [--out experiments/results/bench_detect.json]
+    python experiments/bench_detect.py [--quick] [--cases A,B] [--checkpoint CKPT] \
+        [--out experiments/results/bench_detect.json]
 
 Cases, each in its own process (so its peak RSS is its own), on a procedural 5 x 5 x 5 m
 room from `nerfrpn_jax.data.synth` (oracle grid, cubic: 64^3 or 160^3 voxels):
 
 * ``cpu_model_64`` / ``cpu_model_160``: the shipped CPU model (FCOS + VGG19 of
   configs/synth_fcos_tiny.py, trained at 64 voxels); its weights when it is installed,
-  else random weights (the run says which), one view (``--tta none``). A 160-voxel room is
+  else random weights (the run says which; ``--checkpoint`` times another trained model, e.g. the
+  one shipped before, as a baseline), one view (``--tta none``). A 160-voxel room is
   resampled to 64 first. ``cpu_model_tta_64``: the same with flip test-time augmentation
   (four mirrored views, one after another, then box fusion: the shipped default).
 * ``paper_vgg19_fcos_160``: the paper's VGG19-FCOS (256 channels, 4 head convs, 3D-FRONT
@@ -61,7 +63,7 @@ def _median(values):
     return float(np.median(values)) if values else None
 
 
-def bench_model(case: str, repeats: int) -> dict:
+def bench_model(case: str, repeats: int, checkpoint: str | None = None) -> dict:
     from nerfrpn_jax.detect import inference
     from nerfrpn_jax.testing import random_model
     from nerfrpn_jax.train.config_utils import load_config
@@ -73,8 +75,8 @@ def bench_model(case: str, repeats: int) -> dict:
         model = random_model(load_config(os.path.join(CONFIGS, "fcos_vgg19.py:front3d")))
     else:
         try:
-            model = load_model(None)
-            weights = f"shipped ({model.path})"
+            model = load_model(checkpoint)
+            weights = f"{'shipped' if model.shipped else 'checkpoint'} ({model.path})"
         except ShippedModelMissing:
             model = random_model(load_config(os.path.join(CONFIGS, "synth_fcos_tiny.py")))
     tta = "flips" if "_tta_" in case else "none"
@@ -137,14 +139,14 @@ def bench_sampling(case: str, repeats: int) -> dict:
             "total_s": _median(times), "compile_s": {"sampling": compile_s}}
 
 
-def run_case(case: str, repeats: int) -> dict:
+def run_case(case: str, repeats: int, checkpoint: str | None = None) -> dict:
     t0 = time.perf_counter()
     if case.startswith("sampling"):
         result = bench_sampling(case, repeats)
     elif case.startswith("threshold"):
         result = bench_threshold(case, repeats)
     else:
-        result = bench_model(case, repeats)
+        result = bench_model(case, repeats, checkpoint)
     result["case"] = case
     result["repeats"] = repeats
     usage = resource.getrusage(resource.RUSAGE_SELF)
@@ -179,6 +181,8 @@ def main(argv=None) -> int:
                         help="JSON path (default experiments/results/bench_detect.json; "
                              "quick: bench_detect_quick.json)")
     parser.add_argument("--cases", default=None, help=f"comma-separated subset of {', '.join(CASES)}")
+    parser.add_argument("--checkpoint", default=None,
+                        help="the cpu_model cases' model: a training workdir or step folder (default: shipped)")
     parser.add_argument("--case", default=None, help=argparse.SUPPRESS)  # one case, in a child process
     args = parser.parse_args(argv)
     cases = QUICK_CASES if args.quick else CASES
@@ -189,7 +193,7 @@ def main(argv=None) -> int:
             parser.error(f"--cases: unknown {', '.join(unknown)}; known: {', '.join(CASES)}")
     repeats = args.repeats or (1 if args.quick else 3)
     if args.case:
-        print(json.dumps(run_case(args.case, repeats)))
+        print(json.dumps(run_case(args.case, repeats, args.checkpoint)))
         return 0
 
     here = os.path.dirname(os.path.abspath(__file__))
@@ -201,6 +205,7 @@ def main(argv=None) -> int:
     for case in cases:
         print(f"running {case} ...", flush=True)
         command = [sys.executable, os.path.abspath(__file__), "--case", case, "--repeats", str(repeats)]
+        command += ["--checkpoint", args.checkpoint] if args.checkpoint else []
         proc = subprocess.run(command, capture_output=True, text=True)
         if proc.returncode != 0:
             error = proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else "failed"
@@ -217,6 +222,7 @@ def main(argv=None) -> int:
                     "cpus": os.cpu_count(), "python": sys.version.split()[0], "load_average_at_start": load},
         "quick": bool(args.quick),
         "repeats": repeats,
+        "checkpoint": args.checkpoint or "shipped",
         "note": "medians after one compiling run; each case in its own process "
                 "(peak RSS includes compilation)",
         "results": results,

@@ -25,7 +25,8 @@ Per kind and method (boxes in voxels of each scene's grid, yaw modulo 90 degrees
   (scenes with label files).
 
 Writes OUT/quality.json, OUT/quality.md (one table per metric group) and OUT/sheet.png (top-down
-pictures of the first ``--sheet-scenes`` scenes of every kind, model proposals, top 20, over GT).
+pictures of the first ``--sheet-scenes`` scenes of every kind, model proposals, top 20, over GT;
+``--sheet-scenes 0``: no sheet).
 ``--rescore OUT`` recomputes quality.json and quality.md of an earlier OUT from its saved proposals.
 """
 
@@ -199,7 +200,7 @@ def main(argv=None) -> int:
     parser.add_argument("--rescore", default=None, metavar="OUT", help="recompute an earlier OUT's numbers")
     parser.add_argument("--checkpoint", default=None, help="training workdir or step folder (default: shipped)")
     parser.add_argument("--split", default=None, help="one split of each ROOT's split file (default: all scenes)")
-    parser.add_argument("--sheet-scenes", type=int, default=4)
+    parser.add_argument("--sheet-scenes", type=int, default=4, help="scenes per kind in sheet.png (0: no sheet)")
     parser.add_argument("--no-baseline", action="store_true", help="the model only (e.g. a second checkpoint)")
     parser.add_argument("--tta", choices=("auto", "none", "flips"), default="auto",
                         help="the model's test-time augmentation (auto: as its config says)")
@@ -209,6 +210,8 @@ def main(argv=None) -> int:
         return rescore(Path(args.rescore))
     if not args.grids or not args.out:
         parser.error("--grids and --out are required (or --rescore OUT)")
+    if args.sheet_scenes < 0:
+        parser.error(f"--sheet-scenes must be >= 0, found {args.sheet_scenes}")
 
     from nerfrpn_jax.detect.baseline import ThresholdMethod
     from nerfrpn_jax.detect.inference import ModelMethod
@@ -245,9 +248,10 @@ def main(argv=None) -> int:
             panels += [(root, stage / "proposals" / kind / "model", n) for n in names]
         files.write_json(stage / "quality.json", results)
         files.write_text(stage / "quality.md", markdown(results))
-        contact_sheet(stage / "sheet.png", panels, per_row=max(args.sheet_scenes, 1))
+        if panels:
+            contact_sheet(stage / "sheet.png", panels, per_row=args.sheet_scenes)
     print(markdown(results))
-    print(f"wrote {out}/quality.json, quality.md, sheet.png and proposals/")
+    print(f"wrote {out}/quality.json, quality.md, {'sheet.png, ' if panels else ''}proposals/")
     return 0
 
 

@@ -6,8 +6,16 @@ channels, + ReLU); then flatten. Beyond the paper (off by default), ``roi_geomet
 the RoI's own size, `roi_geometry_features` of the RoI boxes (..., 7) passed beside the pooled
 features: RoI align samples each RoI on a grid in its own normalised frame, so the pooled
 features alone carry its size only through the FPN level and the context, while object
-categories (bed / nightstand, wardrobe / cabinet) differ mostly in size. Then three linear
-outputs:
+categories (bed / nightstand, wardrobe / cabinet) differ mostly in size.
+
+Beyond the paper (off by default), ``grid_width`` > 0 adds a branch on the INPUT grid pooled in
+each RoI (`two_stage.pool_rois`: ``grid_pooled`` (..., G, G, G, C_in), trilinear, stride 1):
+the FPN's coarsest useful level samples a 4 x 4-voxel chair on one or two cells, too few to show
+which way it stands, while the input grid resolves its footprint voxel by voxel. The branch is
+2 x (conv 3^3 + ReLU; ``grid_width`` then 2 ``grid_width`` channels, the second stride 2),
+flatten, a 64-wide ReLU layer, and its own zero-initialised linear outputs added to the three
+below, so a head warm-started from one without the branch (`train.loop.warm_start`) begins
+exactly where that one was. Then three linear outputs:
 
 * ``logits`` (..., 2): objectness, softmax over (non-object, object);
 * ``deltas`` (..., 7): box refinement in the RoI's frame (`roi_coder`, paper eq. 7);
@@ -29,6 +37,7 @@ from nerfrpn_jax.models.conv3d import Conv3D
 from nerfrpn_jax.models.roi_coder import NUM_DELTAS
 
 GEOMETRY_FEATURES = 3
+GRID_EMBED_WIDTH = 64
 _MIN_SIZE_VOXELS = 0.5  # padded (all-zero) RoI rows stay finite
 
 
@@ -51,6 +60,8 @@ class RCNNHead(nn.Module):
       conv_width: their channels (None: the input's C).
       num_categories: K object categories (0: no category output).
       roi_geometry: append `roi_geometry_features` of the RoIs (then ``rois`` is required).
+      grid_width: channels of the input-grid branch (module doc; 0: no branch, then
+        ``grid_pooled`` must be None, else it is required).
       lowering, mixed_precision: passed to every `Conv3D`.
     """
 
@@ -58,13 +69,16 @@ class RCNNHead(nn.Module):
     conv_width: int | None = None
     num_categories: int = 0
     roi_geometry: bool = False
+    grid_width: int = 0
     lowering: str = "auto"
     mixed_precision: bool = False
 
     @nn.compact
-    def __call__(self, pooled: jax.Array, rois: jax.Array | None = None) -> dict:
+    def __call__(self, pooled: jax.Array, rois: jax.Array | None = None,
+                 grid_pooled: jax.Array | None = None) -> dict:
         """pooled (..., S, S, S, C); rois (..., 7) voxels, the boxes they were pooled from
-        (needed with ``roi_geometry``, else unused) -> dict of (..., D) outputs."""
+        (needed with ``roi_geometry``, else unused); grid_pooled (..., G, G, G, C_in), the input
+        grid in the same RoIs (with ``grid_width`` > 0) -> dict of (..., D) outputs."""
         if pooled.ndim < 4 or not pooled.shape[-4] == pooled.shape[-3] == pooled.shape[-2]:
             raise ValueError(f"RCNNHead: expected pooled features (..., S, S, S, C), found "
                              f"{tuple(pooled.shape)}")
@@ -73,6 +87,15 @@ class RCNNHead(nn.Module):
             raise ValueError(f"RCNNHead(roi_geometry=True): expected rois {lead + (BOX_DIM,)} beside "
                              f"pooled features {tuple(pooled.shape)}, found "
                              f"{None if rois is None else tuple(rois.shape)}")
+        if self.grid_width > 0:
+            ok = (grid_pooled is not None and tuple(grid_pooled.shape[:-4]) == lead
+                  and grid_pooled.shape[-4] == grid_pooled.shape[-3] == grid_pooled.shape[-2])
+            want = f"grid_pooled {lead} + (G, G, G, C_in)"
+        else:
+            ok, want = grid_pooled is None, "no grid_pooled"
+        if not ok:
+            raise ValueError(f"RCNNHead(grid_width={self.grid_width}): expected {want}, found "
+                             f"{None if grid_pooled is None else tuple(grid_pooled.shape)}")
         x = pooled.reshape((-1,) + pooled.shape[-4:])
         width = self.conv_width or pooled.shape[-1]
         for i in range(self.num_convs):
@@ -93,6 +116,17 @@ class RCNNHead(nn.Module):
             out["category_logits"] = nn.Dense(self.num_categories + 1,
                                               kernel_init=nn.initializers.normal(0.01),
                                               bias_init=zeros, name="category")(x)
+        if self.grid_width > 0:
+            conv = dict(lowering=self.lowering, mixed_precision=self.mixed_precision)
+            g = grid_pooled.reshape((-1,) + grid_pooled.shape[-4:]).astype(x.dtype)
+            g = nn.relu(Conv3D(self.grid_width, 3, name="grid_conv_0", **conv)(g))
+            g = nn.relu(Conv3D(2 * self.grid_width, 3, strides=2, name="grid_conv_1", **conv)(g))
+            g = nn.relu(nn.Dense(GRID_EMBED_WIDTH, name="grid_embed")(g.reshape((g.shape[0], -1))))
+            for key, name in (("logits", "grid_objectness"), ("deltas", "grid_deltas"),
+                              ("category_logits", "grid_category")):
+                if key in out:
+                    out[key] = out[key] + nn.Dense(out[key].shape[-1], kernel_init=zeros,
+                                                   bias_init=zeros, name=name)(g)
         return {k: v.reshape(lead + v.shape[-1:]) for k, v in out.items()}
 
 

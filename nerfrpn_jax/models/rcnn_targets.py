@@ -4,7 +4,11 @@ Per scene (paper supplement; facts in reference-notes section 9):
 
 * the RoI set is the RPN's proposals (``rois`` (N, 7) voxels, ``roi_valid`` (N,)) plus, when
   ``append_gt`` (default, as torchvision's RoI heads), the scene's GT boxes (valid where
-  ``gt_mask``), so every GT has at least one foreground RoI: N' = N + M rows;
+  ``gt_mask``), so every GT has at least one foreground RoI: N' = N + M rows; beyond the
+  paper, ``jitter_gt`` = J > 0 appends J jittered copies of every GT as well (`jitter_boxes`:
+  turned by up to ``jitter_yaw_deg``, moved and resized by up to 10 %), N' = N + M (1 + J): the
+  RPN's own RoIs of an object mostly share one yaw, so without them the head sees few RoIs
+  whose yaw it must correct;
 * each RoI's best GT by rotated 3D IoU (`nerfrpn_jax.boxes.rotated_iou_3d`); foreground when
   that IoU >= ``fg_iou`` (0.25), background when < ``bg_iou`` (default = ``fg_iou``: every other
   valid RoI, as the paper), ignored in between and where the RoI or GT row is invalid;
@@ -30,6 +34,7 @@ import jax
 import jax.numpy as jnp
 
 from nerfrpn_jax.boxes import rotated_iou_3d
+from nerfrpn_jax.boxes.convention import wrap_angle
 from nerfrpn_jax.models import roi_coder
 from nerfrpn_jax.models.anchor_targets import (
     IGNORE,
@@ -42,6 +47,25 @@ from nerfrpn_jax.models.anchor_targets import (
 PAPER_FG_IOU = 0.25
 BACKGROUND = 0  # category index of background
 _UNIT_BOX = jnp.array([0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 0.0], jnp.float32)
+JITTER_FRACTION = 0.1  # jittered GT: centre moved by up to this fraction of each size, log sizes by up to it
+
+
+def jitter_boxes(key, boxes, copies: int, max_yaw_deg: float):
+    """``copies`` randomly perturbed copies of each box: (B, M, 7) voxels -> (B, M * copies, 7),
+    copy-major (rows ``[c M, (c + 1) M)`` are copy c). Each copy's centre moves along the world
+    axes by ``U(-0.1, 0.1)`` times its (w, l, h), its log sizes by ``U(-0.1, 0.1)`` and its yaw
+    by ``U(-max_yaw_deg, max_yaw_deg)`` degrees (then wrapped to [-pi/2, pi/2))."""
+    boxes = jnp.asarray(boxes, jnp.float32)
+    b, m = boxes.shape[:2]
+    k_shift, k_size, k_yaw = jax.random.split(key, 3)
+    tiled = jnp.tile(boxes, (1, copies, 1))
+    shape = (b, m * copies, 3)
+    shift = jax.random.uniform(k_shift, shape, minval=-JITTER_FRACTION, maxval=JITTER_FRACTION)
+    log_size = jax.random.uniform(k_size, shape, minval=-JITTER_FRACTION, maxval=JITTER_FRACTION)
+    yaw = jnp.deg2rad(max_yaw_deg) * jax.random.uniform(k_yaw, (b, m * copies), minval=-1.0, maxval=1.0)
+    sizes = tiled[..., 3:6]
+    return jnp.concatenate([tiled[..., :3] + shift * sizes, sizes * jnp.exp(log_size),
+                            wrap_angle(tiled[..., 6] + yaw)[..., None]], axis=-1)
 
 
 def match_rois(rois, roi_valid, gt_boxes, gt_mask, fg_iou: float = PAPER_FG_IOU,
@@ -73,7 +97,8 @@ def match_rois(rois, roi_valid, gt_boxes, gt_mask, fg_iou: float = PAPER_FG_IOU,
 
 def rcnn_targets(key, rois, roi_valid, gt_boxes, gt_mask, gt_labels=None, has_labels=None, *,
                  fg_iou: float = PAPER_FG_IOU, bg_iou: float | None = None,
-                 num_samples: int = 256, positive_fraction: float = 0.5, append_gt: bool = True):
+                 num_samples: int = 256, positive_fraction: float = 0.5, append_gt: bool = True,
+                 jitter_gt: int = 0, jitter_yaw_deg: float = 45.0):
     """Matching + sampling + targets for a batch (module doc).
 
     Args:
@@ -82,9 +107,10 @@ def rcnn_targets(key, rois, roi_valid, gt_boxes, gt_mask, gt_labels=None, has_la
       gt_boxes: (B, M, 7) voxels. gt_mask: (B, M) bool.
       gt_labels: optional (B, M) int, 1..K known categories, < 1 unknown.
       has_labels: optional (B,) bool, whether background RoIs get the category target 0.
+      jitter_gt, jitter_yaw_deg: jittered GT copies appended as RoIs (module doc; 0: none).
 
     Returns:
-      dict of (B, S) arrays, S = ``num_samples``: ``indices`` int32 into the N' = N (+ M) RoI
+      dict of (B, S) arrays, S = ``num_samples``: ``indices`` int32 into the N' = N (+ M (1 + J)) RoI
       rows; ``rois`` (B, S, 7) the sampled RoIs; ``valid`` bool; ``is_foreground`` bool;
       ``deltas`` (B, S, 7) `roi_coder` targets (0 off the foreground); ``matched_boxes``
       (B, S, 7) the matched GT (the RoI itself off the foreground); ``iou`` float32 best IoU;
@@ -111,6 +137,10 @@ def rcnn_targets(key, rois, roi_valid, gt_boxes, gt_mask, gt_labels=None, has_la
     if append_gt:
         rois = jnp.concatenate([rois, gt_boxes], axis=1)
         roi_valid = jnp.concatenate([roi_valid, gt_mask], axis=1)
+    if jitter_gt > 0:
+        key, jitter_key = jax.random.split(key)
+        rois = jnp.concatenate([rois, jitter_boxes(jitter_key, gt_boxes, jitter_gt, jitter_yaw_deg)], axis=1)
+        roi_valid = jnp.concatenate([roi_valid, jnp.tile(gt_mask, (1, jitter_gt))], axis=1)
 
     def one(k, boxes, valid, gt, mask, labels_gt, labelled):
         labels, matched, max_iou = match_rois(boxes, valid, gt, mask, fg_iou, bg_iou)

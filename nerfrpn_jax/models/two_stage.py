@@ -15,11 +15,16 @@ Per batch (static shapes throughout, units voxels, boxes in the `nerfrpn_jax.box
    (``roi_nms_iou`` 0.3 and ``num_rois`` 2,500 in the paper): (B, N, 7) boxes, (B, N) valid;
 3. `roi_align.multilevel_roi_align` per scene (vmapped), each RoI enlarged by ``enlarge``
    (1.2), max-pooled to ``output_size``^3 (3) bins from the FPN level its size selects;
+   With ``grid_width`` > 0 (beyond the paper) the input grid itself is sampled in each RoI too,
+   enlarged by ``grid_enlarge`` (1.5), to ``grid_pool_size``^3 (8) bins, trilinear and averaged
+   (`roi_align.roi_align_3d` at stride 1);
 4. ``classify``: `RCNNHead` on the pooled features (and the RoIs, for its ``roi_geometry``
-   option) -> objectness logits, RoI-frame deltas, optional K + 1 category
-   logits (category 0 = background, 1..K = the config's vocabulary in order);
+   option, and the grid samples, for its grid branch) -> objectness logits, RoI-frame deltas,
+   optional K + 1 category logits (category 0 = background, 1..K = the config's vocabulary in
+   order);
 5. training: `rcnn_targets.rcnn_targets` samples ``num_samples`` (256) RoIs (with the GT boxes
-   appended) before step 3 and `rcnn_losses.rcnn_loss` scores them; prediction:
+   appended, and ``jitter_gt`` jittered copies of each turned by up to ``jitter_yaw_deg``)
+   before step 3 and `rcnn_losses.rcnn_loss` scores them; prediction:
    `rcnn_postprocess.rcnn_detections` (score >= 0.5, NMS 0.1, refined or re-scored RoIs).
 
 Freezing (``freeze_rpn``, the default for training on top of a trained RPN): the extractor and
@@ -70,9 +75,11 @@ class SecondStageConfig:
 
     RoIs: ``num_rois`` proposals after NMS at ``roi_nms_iou``. RoI align: ``output_size``,
     ``sampling_ratio``, ``pool``, ``enlarge``, ``level_mode`` (`roi_align`). Head:
-    ``head_convs``, ``conv_width``, ``roi_geometry`` (`rcnn_head.RCNNHead`; False: the
-    paper's head), ``categories`` (the K names of category ids 1..K; empty:
-    no category output). Targets: ``fg_iou``, ``num_samples``, ``positive_fraction``. Loss:
+    ``head_convs``, ``conv_width``, ``roi_geometry``, ``grid_width`` (`rcnn_head.RCNNHead`;
+    False / 0: the paper's head), ``categories`` (the K names of category ids 1..K; empty:
+    no category output); the grid branch's RoI sampling ``grid_pool_size``, ``grid_enlarge``.
+    Targets: ``fg_iou``, ``num_samples``, ``positive_fraction``, ``jitter_gt``,
+    ``jitter_yaw_deg`` (`rcnn_targets.rcnn_targets`). Loss:
     ``box_weight`` (lambda), ``category_weight``. Test time: ``score_threshold``, ``nms_iou``,
     ``max_detections`` (None: ``num_rois``), ``refine`` (False: re-score the RoIs only).
     Training: ``freeze_rpn``, ``rpn_loss_weight`` (module doc).
@@ -88,10 +95,15 @@ class SecondStageConfig:
     head_convs: int = 0
     conv_width: int | None = None
     roi_geometry: bool = False
+    grid_width: int = 0
+    grid_pool_size: int = 8
+    grid_enlarge: float = 1.5
     categories: tuple = ()
     fg_iou: float = rcnn_targets.PAPER_FG_IOU
     num_samples: int = 256
     positive_fraction: float = 0.5
+    jitter_gt: int = 0
+    jitter_yaw_deg: float = 45.0
     box_weight: float = rcnn_losses.PAPER_BOX_WEIGHT
     category_weight: float = 1.0
     score_threshold: float = rcnn_postprocess.PAPER_SCORE_THRESHOLD
@@ -108,6 +120,10 @@ class SecondStageConfig:
         if self.num_rois < 1 or self.num_samples < 1:
             raise ValueError(f"SecondStageConfig: num_rois and num_samples must be >= 1, found "
                              f"{self.num_rois}, {self.num_samples}")
+        if self.grid_width < 0 or self.grid_pool_size < 2 or self.grid_enlarge <= 0 or self.jitter_gt < 0:
+            raise ValueError(f"SecondStageConfig: need grid_width >= 0, grid_pool_size >= 2, "
+                             f"grid_enlarge > 0 and jitter_gt >= 0, found {self.grid_width}, "
+                             f"{self.grid_pool_size}, {self.grid_enlarge}, {self.jitter_gt}")
 
     @property
     def num_categories(self) -> int:
@@ -151,7 +167,8 @@ class TwoStageDetector(nn.Module):
                                            num_scales=c.fcos_num_scales, **conv)
         s = self.second
         self.rcnn = RCNNHead(num_convs=s.head_convs, conv_width=s.conv_width,
-                             roi_geometry=s.roi_geometry, num_categories=s.num_categories, **conv)
+                             roi_geometry=s.roi_geometry, grid_width=s.grid_width,
+                             num_categories=s.num_categories, **conv)
 
     @property
     def rpn(self) -> Detector:
@@ -174,16 +191,21 @@ class TwoStageDetector(nn.Module):
         features = self.features(grid, train)
         return features, self.head(features)
 
-    def classify(self, pooled, rois):
-        """`RCNNHead` outputs of pooled RoI features (..., S, S, S, C) and their RoIs (..., 7)."""
-        return self.rcnn(pooled, rois)
+    def classify(self, pooled, rois, grid_pooled=None):
+        """`RCNNHead` outputs of pooled RoI features (..., S, S, S, C), their RoIs (..., 7) and,
+        with the grid branch, the input grid sampled in them (..., G, G, G, C_in)."""
+        return self.rcnn(pooled, rois, grid_pooled)
 
     def __call__(self, grid, train: bool = False):
         features, outputs = self.forward(grid, train)
         if self.is_initializing():
             s = self.second.output_size
             width = features[0].shape[-1] * (len(features) if self.second.level_mode == "all" else 1)
-            self.classify(jnp.zeros((1, s, s, s, width), features[0].dtype), jnp.ones((1, 7), jnp.float32))
+            g = self.second.grid_pool_size
+            grid_pooled = (jnp.zeros((1, g, g, g, grid.shape[-1]), features[0].dtype)
+                           if self.second.grid_width else None)
+            self.classify(jnp.zeros((1, s, s, s, width), features[0].dtype), jnp.ones((1, 7), jnp.float32),
+                          grid_pooled)
         return outputs
 
 
@@ -195,17 +217,25 @@ def build_two_stage(config: DetectorConfig | Mapping | None = None,
     return TwoStageDetector(build_detector(config).config, second_stage_config(second))
 
 
-def pool_rois(model: TwoStageDetector, features, rois, sizes):
+def pool_rois(model: TwoStageDetector, features, rois, sizes, grid):
     """RoI align of a batch: features list of (B, W_l, L_l, H_l, C), rois (B, N, 7) voxels,
-    sizes (B, 3) unpadded scene extent (voxels) -> (B, N, S, S, S, C')."""
+    sizes (B, 3) unpadded scene extent (voxels), grid (B, W, L, H, C_in) the input ->
+    (pooled (B, N, S, S, S, C'), grid_pooled (B, N, G, G, G, C_in) or None without the grid
+    branch)."""
     s = model.second
+    sizes = jnp.asarray(sizes, jnp.float32)
 
     def one(feats, boxes, size):
         return roi_align.multilevel_roi_align(feats, boxes, model.strides, level_mode=s.level_mode,
                                               output_size=s.output_size, sampling_ratio=s.sampling_ratio,
                                               pool=s.pool, enlarge=s.enlarge, scene_size=size)
 
-    return jax.vmap(one)(list(features), rois, jnp.asarray(sizes, jnp.float32))
+    def one_grid(volume, boxes, size):
+        return roi_align.roi_align_3d(volume, boxes, 1.0, output_size=s.grid_pool_size, sampling_ratio=2,
+                                      pool="avg", enlarge=s.grid_enlarge, scene_size=size)
+
+    pooled = jax.vmap(one)(list(features), rois, sizes)
+    return pooled, (jax.vmap(one_grid)(grid, rois, sizes) if s.grid_width else None)
 
 
 def sizes_from_mask(mask):
@@ -254,9 +284,10 @@ def loss_fn(model: TwoStageDetector, params, state, batch, key, *, train: bool =
     targets = rcnn_targets.rcnn_targets(
         roi_key, jax.lax.stop_gradient(rois["boxes"]), rois["valid"], batch["boxes"], batch["box_mask"],
         batch.get("labels") if s.num_categories else None, fg_iou=s.fg_iou,
-        num_samples=s.num_samples, positive_fraction=s.positive_fraction)
-    pooled = pool_rois(model, features, targets["rois"], sizes)
-    head_out = model.apply(variables, pooled, targets["rois"], method=TwoStageDetector.classify)
+        num_samples=s.num_samples, positive_fraction=s.positive_fraction, jitter_gt=s.jitter_gt,
+        jitter_yaw_deg=s.jitter_yaw_deg)
+    pooled, grid_pooled = pool_rois(model, features, targets["rois"], sizes, batch["grid"])
+    head_out = model.apply(variables, pooled, targets["rois"], grid_pooled, method=TwoStageDetector.classify)
     rcnn_total, rcnn_parts = rcnn_losses.rcnn_loss(head_out, targets, box_weight=s.box_weight,
                                                    category_weight=s.category_weight)
     total = rcnn_total + s.rpn_loss_weight * rpn_total
@@ -273,8 +304,8 @@ def stage_outputs(model: TwoStageDetector, variables, batch):
     ``batch["grid"]``, ``batch["mask"]`` and ``batch["sizes"]`` (B, 3)."""
     features, outputs = model.apply(variables, batch["grid"], False, method=TwoStageDetector.forward)
     rois = proposals_from_outputs(model.roi_source, outputs, batch["mask"], batch["sizes"])
-    pooled = pool_rois(model, features, rois["boxes"], batch["sizes"])
-    head = model.apply(variables, pooled, rois["boxes"], method=TwoStageDetector.classify)
+    pooled, grid_pooled = pool_rois(model, features, rois["boxes"], batch["sizes"], batch["grid"])
+    head = model.apply(variables, pooled, rois["boxes"], grid_pooled, method=TwoStageDetector.classify)
     return {"rois": rois["boxes"], "roi_scores": rois["scores"], "roi_valid": rois["valid"], "head": head,
             "rpn_outputs": outputs}
 

@@ -38,6 +38,7 @@ from pathlib import Path
 
 import jax
 import numpy as np
+from flax import traverse_util
 
 from nerfrpn_jax import files
 from nerfrpn_jax.errors import InputError
@@ -306,7 +307,9 @@ def warm_start(state: TrainState, source: str, tx) -> tuple[TrainState, str]:
     checkpoint ``source`` (a workdir, a checkpoints/{best,latest}/<step> folder, or "shipped")
     and a fresh optimizer state (step, key and schedule start from scratch), and a note naming
     the checkpoint for the log. A two-stage model may start from an RPN checkpoint: its
-    second-stage parameters (``params["rcnn"]``), absent there, keep their initialisation; an
+    second-stage parameters (``params["rcnn"]``), absent there, keep their initialisation (so
+    do the second-stage layers a two-stage checkpoint lacks, e.g. the grid branch of
+    `rcnn_head.RCNNHead`, added beside the checkpoint's head); an
     RPN may start from a two-stage checkpoint (the shipped model is one): it takes the RPN's
     variables and leaves the second stage's.
 
@@ -342,8 +345,10 @@ def warm_start(state: TrainState, source: str, tx) -> tuple[TrainState, str]:
         if len(got) != len(want) - kept:
             raise TrainSetupError(f"train.init_from={source}: {len(got)} {name} arrays, the model has "
                                   f"{len(want)}")
-    if "rcnn" in state.params and "rcnn" not in params:
-        params = {**params, "rcnn": state.params["rcnn"]}
+    if "rcnn" in state.params:  # the kept second-stage arrays, beside the loaded ones
+        merged = {**traverse_util.flatten_dict(state.params["rcnn"]),
+                  **traverse_util.flatten_dict(params.get("rcnn", {}))}
+        params = {**params, "rcnn": traverse_util.unflatten_dict(merged)}
     params = jax.tree.map(np.asarray, params)
     state = state.replace(params=params, model_state=jax.tree.map(np.asarray, model_state),
                           opt_state=tx.init(params))

@@ -1,8 +1,9 @@
 """The shipped model (nerfrpn_jax/assets/shipped/) loads and finds the objects of procedural
 rooms it has not seen: oracle grids with NeRF-like corruption, and clean rooms standing turned
 in the grid (`--room-yaw uniform`), whose rotated boxes test its yaw. It is two-stage: the RPN
-alone (``stage="rpn"``, one view) and the default path (its second stage refining, scoring and
-naming the RPN's boxes, on four mirrored views fused) are both checked."""
+alone (``stage="rpn"``, one view) and the default path (its second stage, with its branch on the
+input grid, refining, scoring and naming the RPN's boxes, on four mirrored views fused) are both
+checked."""
 
 import numpy as np
 import pytest
@@ -81,17 +82,18 @@ def test_shipped_default_path_refines_fuses_and_names_the_objects(shipped):
             if len(hits):  # the best-scored detection on this GT box
                 matched += 1
                 correct += props.categories[hits[0]] == gt_category
-    # On the same five rooms the default path (second stage refining, four mirrored views
-    # fused) gives recall@0.25 0.953 (61 / 64), AP@0.25 0.913, recall@0.5 0.797 (51 / 64),
-    # AP@0.5 0.762 (one view: 0.589; the RPN alone: 0.532), rotated boxes 5.8 deg and
-    # recall@0.5 0.59 (13 / 22), and the best-scored detection on each found GT box names its
-    # category right 55 times in 61 (CPU). Margins of a few boxes; a second stage that does
-    # not refine, a fusion that does not help (AP@0.5 at one view's) or categories at random
-    # (1 in 15) fail.
-    assert metrics["recall_25"] >= 0.89, metrics
-    assert metrics["ap_25"] >= 0.85, metrics
-    assert metrics["recall_50"] >= 0.72, metrics
-    assert metrics["ap_50"] >= 0.70, metrics
-    assert correct / matched >= 0.82, (correct, matched)
-    assert rotated["median_yaw_error_deg"] <= 10.0, rotated
-    assert rotated["recall_50"] >= 0.45, rotated
+    # On the same five rooms the default path (second stage refining, with its input-grid
+    # branch, four mirrored views fused) gives recall@0.25 0.984 (63 / 64), AP@0.25 0.961,
+    # recall@0.5 0.891 (57 / 64), AP@0.5 0.860 (one view: 0.754; the RPN alone: 0.532; the
+    # previous shipped model, no grid branch: 0.953 / 0.913 / 0.797 / 0.762), rotated boxes
+    # 4.9 deg and recall@0.5 0.82 (18 / 22), and the best-scored detection on each found GT box
+    # names its category right 61 times in 63 (CPU). Margins of a few boxes; a second stage
+    # that does not refine, a grid branch that does not help (AP@0.5 at the previous model's),
+    # a fusion that does not help (AP@0.5 at one view's) or categories at random (1 in 15) fail.
+    assert metrics["recall_25"] >= 0.92, metrics
+    assert metrics["ap_25"] >= 0.90, metrics
+    assert metrics["recall_50"] >= 0.81, metrics
+    assert metrics["ap_50"] >= 0.79, metrics
+    assert correct / matched >= 0.88, (correct, matched)
+    assert rotated["median_yaw_error_deg"] <= 8.0, rotated
+    assert rotated["recall_50"] >= 0.68, rotated

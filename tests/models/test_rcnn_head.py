@@ -154,3 +154,30 @@ def test_roi_geometry_features_and_head_options():
                                rtol=1e-6)  # size only: position and yaw do not enter
     with pytest.raises(ValueError, match=r"expected rois \(2, 5, 7\)"):
         head.apply(params, x)
+
+
+def test_grid_branch_starts_at_zero_and_checks_its_input():
+    """The input-grid branch adds zero-initialised outputs: a fresh head with it predicts what
+    the same head without it does, its gradients reach the branch's output layers, and a missing
+    or misshapen ``grid_pooled`` is named."""
+    x = jnp.asarray(np.random.default_rng(0).normal(size=(2, 5, 3, 3, 3, 4)), jnp.float32)
+    g = jnp.asarray(np.random.default_rng(1).uniform(size=(2, 5, 6, 6, 6, 2)), jnp.float32)
+    plain = rh.RCNNHead(num_categories=3)
+    with_grid = rh.RCNNHead(num_categories=3, grid_width=4)
+    p_plain = plain.init(jax.random.PRNGKey(0), x)
+    p_grid = with_grid.init(jax.random.PRNGKey(0), x, None, g)
+    assert set(p_grid["params"]) == set(p_plain["params"]) | {
+        "grid_conv_0", "grid_conv_1", "grid_embed", "grid_objectness", "grid_deltas", "grid_category"}
+    shared = {"params": {**p_grid["params"], **p_plain["params"]}}
+    a, b = plain.apply(p_plain, x), with_grid.apply(shared, x, None, g)
+    for k in a:
+        np.testing.assert_allclose(a[k], b[k], atol=1e-6)
+    grads = jax.grad(lambda p: jnp.sum(with_grid.apply({"params": p}, x, None, g)["deltas"][..., 6]))(
+        shared["params"])
+    assert float(jnp.abs(grads["grid_deltas"]["kernel"]).max()) > 0
+    with pytest.raises(ValueError, match=r"grid_width=4.*expected grid_pooled"):
+        with_grid.apply(shared, x)
+    with pytest.raises(ValueError, match=r"grid_width=4.*found \(2, 5, 6, 6, 5, 2\)"):
+        with_grid.apply(shared, x, None, g[..., :5, :])
+    with pytest.raises(ValueError, match=r"grid_width=0.*no grid_pooled"):
+        plain.apply(p_plain, x, None, g)

@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from nerfrpn_jax.boxes import rotated_iou_3d
 from nerfrpn_jax.models import rcnn_targets as rt
 from nerfrpn_jax.models import roi_coder
 
@@ -132,3 +133,37 @@ def test_without_appended_gt_and_bad_shapes():
         rt.rcnn_targets(jax.random.PRNGKey(0), ROIS, ROI_VALID, gt, mask)
     with pytest.raises(ValueError, match="gt_labels shape"):
         rt.rcnn_targets(jax.random.PRNGKey(0), rois, valid, gt, mask, labels[:, :1])
+
+
+def test_jittered_gt_copies_stay_within_their_ranges_and_are_seeded():
+    boxes = jnp.asarray(np.stack([GT, GT]))
+    a = np.asarray(rt.jitter_boxes(jax.random.PRNGKey(3), boxes, 3, 45.0))
+    assert a.shape == (2, 6, 7)
+    np.testing.assert_array_equal(a, rt.jitter_boxes(jax.random.PRNGKey(3), boxes, 3, 45.0))
+    src = np.tile(np.stack([GT, GT]), (1, 3, 1))  # copy-major
+    f = rt.JITTER_FRACTION
+    assert np.all(np.abs(a[..., :3] - src[..., :3]) <= f * src[..., 3:6] + 1e-5)
+    assert np.all(np.abs(np.log(a[..., 3:6] / src[..., 3:6])) <= f + 1e-5)
+    turn = (a[..., 6] - src[..., 6] + np.pi / 2) % np.pi - np.pi / 2  # yaw modulo a half turn
+    assert np.all(np.abs(turn) <= np.deg2rad(45.0) + 1e-5) and np.std(turn) > 0.1
+    assert np.all((a[..., 6] >= -np.pi / 2) & (a[..., 6] < np.pi / 2))
+
+
+def test_jittered_gt_rows_are_appended_after_the_gt_and_teach_the_yaw():
+    rois, valid, gt, mask, labels = _batch()
+    t = rt.rcnn_targets(jax.random.PRNGKey(0), rois, valid, gt, mask, labels, num_samples=S,
+                        jitter_gt=4, jitter_yaw_deg=40.0)
+    idx, fg = np.asarray(t["indices"]), np.asarray(t["is_foreground"])
+    assert idx.max() < N + 2 * (1 + 4)
+    jittered = fg & (idx >= N + 2)
+    assert jittered.any()
+    # a jittered RoI's yaw target undoes its turn: decoded, it is its GT box again
+    decoded = np.asarray(roi_coder.decode(t["deltas"], t["rois"]))
+    np.testing.assert_allclose(
+        np.asarray(rotated_iou_3d(jnp.asarray(decoded[jittered]), jnp.asarray(GT))).max(axis=1), 1.0,
+        atol=1e-4)
+    assert np.abs(np.asarray(t["deltas"])[..., 6][jittered]).max() > 0.01
+    # without jitter the sample is that of the plain call (same key use)
+    plain = rt.rcnn_targets(jax.random.PRNGKey(0), rois, valid, gt, mask, labels, num_samples=S)
+    again = rt.rcnn_targets(jax.random.PRNGKey(0), rois, valid, gt, mask, labels, num_samples=S, jitter_gt=0)
+    np.testing.assert_array_equal(plain["indices"], again["indices"])

@@ -132,3 +132,40 @@ def test_check_config_names_missing_rcnn_keys(setup):
         del config.rcnn["num_rois"]
     with pytest.raises(ValueError, match=r"rcnn\.num_rois"):
         presets.check_config(config)
+
+
+def test_grid_branch_warm_starts_beside_a_head_without_it_and_trains(synth_root, setup, monkeypatch):
+    """A second stage with the input-grid branch and jittered GT RoIs, warm-started from a
+    two-stage checkpoint without the branch: the checkpoint's arrays are taken, the branch keeps
+    its initialisation, and one frozen-RPN step moves the branch."""
+    batch = setup[2]
+    without = tiny_config(synth_root, "configs/synth_rcnn_tiny.py", **RCNN_TINY,
+                          **{"rcnn.grid_width": 0, "rcnn.jitter_gt": 0})
+    old_variables = dict(random_model(without, seed=1).variables)
+    old_params = old_variables.pop("params")
+    model_state = old_variables
+    config = tiny_config(synth_root, "configs/synth_rcnn_tiny.py", **RCNN_TINY,
+                         **{"rcnn.grid_width": 2, "rcnn.grid_pool_size": 4, "rcnn.jitter_gt": 1})
+    params = dict(random_model(config, seed=2).variables)["params"]
+    branch = {"grid_conv_0", "grid_conv_1", "grid_embed", "grid_objectness", "grid_deltas", "grid_category"}
+    assert set(params["rcnn"]) == set(old_params["rcnn"]) | branch
+    old = type("Loaded", (), {})()
+    old.variables = {"params": old_params, **model_state}
+    old.path, old.kind, old.step = "two_stage_ckpt", "latest", 5
+    monkeypatch.setattr("nerfrpn_jax.train.trained_model.load_model", lambda source: old)
+    tx = optim.make_optimizer(config.optim)
+    state = TrainState(step=jnp.zeros((), jnp.int32), params=params, model_state=model_state,
+                       opt_state=tx.init(params), rng=jax.random.PRNGKey(0))
+    warm, _ = loop_lib.warm_start(state, "some/run", tx)
+    for name in set(params["rcnn"]):
+        want = params["rcnn"][name] if name in branch else old_params["rcnn"][name]
+        for a, b in zip(jax.tree.leaves(warm.params["rcnn"][name]), jax.tree.leaves(want)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    model = build_trainable(config)
+    step = jax.jit(step_lib.make_train_step(model, tx, optim.make_schedule(config.optim, 10),
+                                            augment=step_lib.augment_kwargs(config.augment),
+                                            axis_name=None, trainable=trainable_mask(config, warm.params)))
+    new, metrics = step(warm, jax.tree.map(lambda x: x[0], batch.arrays))
+    assert bool(metrics["finite"])
+    assert not np.array_equal(np.asarray(new.params["rcnn"]["grid_deltas"]["kernel"]),
+                              np.asarray(warm.params["rcnn"]["grid_deltas"]["kernel"]))
