@@ -7,7 +7,7 @@ x1.2, max-pooled to 3^3 from the FPN level the RoI's size selects, optional 2 x 
 at test time score >= 0.5 then NMS 0.1; fine-tuning with AdamW lr 1e-4, weight decay 1e-4.
 Beyond the paper: ``categories`` (K names; ids 1..K, background 0) add a K + 1-way output;
 ``roi_geometry`` and ``grid_width`` (`nerfrpn_jax.models.rcnn_head.RCNNHead`) and ``jitter_gt``
-(`nerfrpn_jax.models.rcnn_targets`) are off here.
+(`nerfrpn_jax.models.rcnn_targets`) are off here, ``yaw_weight`` (`rcnn_losses`) is 1.
 """
 
 import ml_collections
@@ -37,6 +37,7 @@ def rcnn_config(categories=()) -> ml_collections.ConfigDict:
         jitter_gt=0,  # beyond the paper: jittered copies of each GT appended to the RoIs
         jitter_yaw_deg=45.0,  # their yaw perturbation, up to +-this
         box_weight=5.0,  # lambda
+        yaw_weight=1.0,  # beyond the paper: the yaw delta's share of the box term (1: plain sum)
         category_weight=1.0,
         score_threshold=0.5,  # test time
         nms_iou=0.1,  # test time

@@ -6,7 +6,9 @@ batch (`rcnn_targets.rcnn_targets`), the head run on ``targets["rois"]``:
 * ``L_obj``: 2-way softmax cross entropy (class 1 = object), averaged over valid samples;
 * ``L_box``: smooth L1 (``smooth_l1_beta``, 1/9 as the RPN's) on the 7 deltas, summed over the
   foreground samples and divided by the number of valid samples (the project's RPN / torchvision
-  normalisation); ``box_weight`` = lambda = 5 (paper);
+  normalisation); ``box_weight`` = lambda = 5 (paper); beyond the paper, ``yaw_weight`` scales
+  the yaw delta's term (1: the paper's plain sum; its target g_theta = d_theta / (2 pi) spans
+  only [-1/8, 1/8), so a 20 deg turn weighs what a 5 % shift of the centre does);
 * ``L_cat``: (K + 1)-way softmax cross entropy (class 0 = background) averaged over the
   samples with a category target (``category_valid``); 0 when there are none or the head has
   no category output.
@@ -18,6 +20,7 @@ import jax
 import jax.numpy as jnp
 
 from nerfrpn_jax.models.losses import smooth_l1
+from nerfrpn_jax.models.roi_coder import NUM_DELTAS
 
 PAPER_BOX_WEIGHT = 5.0
 
@@ -29,7 +32,7 @@ def softmax_cross_entropy(logits, labels):
 
 
 def rcnn_loss(outputs, targets, *, box_weight: float = PAPER_BOX_WEIGHT,
-              category_weight: float = 1.0, smooth_l1_beta: float = 1.0 / 9.0):
+              category_weight: float = 1.0, smooth_l1_beta: float = 1.0 / 9.0, yaw_weight: float = 1.0):
     """The second-stage objective.
 
     Args:
@@ -44,7 +47,8 @@ def rcnn_loss(outputs, targets, *, box_weight: float = PAPER_BOX_WEIGHT,
     num_valid = jnp.maximum(jnp.sum(valid), 1).astype(jnp.float32)
     ce = softmax_cross_entropy(outputs["logits"], fg.astype(jnp.int32))
     obj = jnp.sum(jnp.where(valid, ce, 0.0)) / num_valid
-    per_roi = jnp.sum(smooth_l1(outputs["deltas"] - targets["deltas"], smooth_l1_beta), axis=-1)
+    weights = jnp.ones((NUM_DELTAS,), jnp.float32).at[NUM_DELTAS - 1].set(yaw_weight)
+    per_roi = jnp.sum(weights * smooth_l1(outputs["deltas"] - targets["deltas"], smooth_l1_beta), axis=-1)
     box = jnp.sum(jnp.where(fg & valid, per_roi, 0.0)) / num_valid
     total = obj + box_weight * box
     cat = jnp.zeros((), jnp.float32)

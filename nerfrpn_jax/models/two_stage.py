@@ -80,7 +80,7 @@ class SecondStageConfig:
     no category output); the grid branch's RoI sampling ``grid_pool_size``, ``grid_enlarge``.
     Targets: ``fg_iou``, ``num_samples``, ``positive_fraction``, ``jitter_gt``,
     ``jitter_yaw_deg`` (`rcnn_targets.rcnn_targets`). Loss:
-    ``box_weight`` (lambda), ``category_weight``. Test time: ``score_threshold``, ``nms_iou``,
+    ``box_weight`` (lambda), ``yaw_weight``, ``category_weight`` (`rcnn_losses.rcnn_loss`). Test time: ``score_threshold``, ``nms_iou``,
     ``max_detections`` (None: ``num_rois``), ``refine`` (False: re-score the RoIs only).
     Training: ``freeze_rpn``, ``rpn_loss_weight`` (module doc).
     """
@@ -105,6 +105,7 @@ class SecondStageConfig:
     jitter_gt: int = 0
     jitter_yaw_deg: float = 45.0
     box_weight: float = rcnn_losses.PAPER_BOX_WEIGHT
+    yaw_weight: float = 1.0
     category_weight: float = 1.0
     score_threshold: float = rcnn_postprocess.PAPER_SCORE_THRESHOLD
     nms_iou: float = rcnn_postprocess.PAPER_NMS_IOU
@@ -120,10 +121,11 @@ class SecondStageConfig:
         if self.num_rois < 1 or self.num_samples < 1:
             raise ValueError(f"SecondStageConfig: num_rois and num_samples must be >= 1, found "
                              f"{self.num_rois}, {self.num_samples}")
-        if self.grid_width < 0 or self.grid_pool_size < 2 or self.grid_enlarge <= 0 or self.jitter_gt < 0:
+        if (self.grid_width < 0 or self.grid_pool_size < 2 or self.grid_enlarge <= 0 or self.jitter_gt < 0
+                or self.yaw_weight < 0):
             raise ValueError(f"SecondStageConfig: need grid_width >= 0, grid_pool_size >= 2, "
-                             f"grid_enlarge > 0 and jitter_gt >= 0, found {self.grid_width}, "
-                             f"{self.grid_pool_size}, {self.grid_enlarge}, {self.jitter_gt}")
+                             f"grid_enlarge > 0, jitter_gt >= 0 and yaw_weight >= 0, found {self.grid_width}, "
+                             f"{self.grid_pool_size}, {self.grid_enlarge}, {self.jitter_gt}, {self.yaw_weight}")
 
     @property
     def num_categories(self) -> int:
@@ -289,7 +291,7 @@ def loss_fn(model: TwoStageDetector, params, state, batch, key, *, train: bool =
     pooled, grid_pooled = pool_rois(model, features, targets["rois"], sizes, batch["grid"])
     head_out = model.apply(variables, pooled, targets["rois"], grid_pooled, method=TwoStageDetector.classify)
     rcnn_total, rcnn_parts = rcnn_losses.rcnn_loss(head_out, targets, box_weight=s.box_weight,
-                                                   category_weight=s.category_weight)
+                                                   category_weight=s.category_weight, yaw_weight=s.yaw_weight)
     total = rcnn_total + s.rpn_loss_weight * rpn_total
     parts.update({"rcnn_objectness": rcnn_parts["objectness"], "rcnn_box": rcnn_parts["box"],
                   "rcnn_category": rcnn_parts["category"],

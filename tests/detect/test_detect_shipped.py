@@ -83,17 +83,17 @@ def test_shipped_default_path_refines_fuses_and_names_the_objects(shipped):
                 matched += 1
                 correct += props.categories[hits[0]] == gt_category
     # On the same five rooms the default path (second stage refining, with its input-grid
-    # branch, four mirrored views fused) gives recall@0.25 0.984 (63 / 64), AP@0.25 0.961,
-    # recall@0.5 0.891 (57 / 64), AP@0.5 0.860 (one view: 0.754; the RPN alone: 0.532; the
+    # branch, four mirrored views fused) gives recall@0.25 1.0 (64 / 64), AP@0.25 0.975,
+    # recall@0.5 0.906 (58 / 64), AP@0.5 0.889 (one view: 0.805; the RPN alone: 0.532; the
     # previous shipped model, no grid branch: 0.953 / 0.913 / 0.797 / 0.762), rotated boxes
     # 4.9 deg and recall@0.5 0.82 (18 / 22), and the best-scored detection on each found GT box
-    # names its category right 61 times in 63 (CPU). Margins of a few boxes; a second stage
+    # names its category right 64 times in 64 (CPU). Margins of a few boxes; a second stage
     # that does not refine, a grid branch that does not help (AP@0.5 at the previous model's),
     # a fusion that does not help (AP@0.5 at one view's) or categories at random (1 in 15) fail.
-    assert metrics["recall_25"] >= 0.92, metrics
-    assert metrics["ap_25"] >= 0.90, metrics
-    assert metrics["recall_50"] >= 0.81, metrics
-    assert metrics["ap_50"] >= 0.79, metrics
-    assert correct / matched >= 0.88, (correct, matched)
+    assert metrics["recall_25"] >= 0.95, metrics
+    assert metrics["ap_25"] >= 0.92, metrics
+    assert metrics["recall_50"] >= 0.84, metrics
+    assert metrics["ap_50"] >= 0.82, metrics
+    assert correct / matched >= 0.9, (correct, matched)
     assert rotated["median_yaw_error_deg"] <= 8.0, rotated
     assert rotated["recall_50"] >= 0.68, rotated

@@ -72,3 +72,20 @@ def test_empty_sample_and_gradients_are_finite():
     # Only the foreground rows get box gradients, only valid rows objectness gradients.
     assert np.all(np.asarray(grads["deltas"])[0, 2:] == 0)
     assert np.all(np.asarray(grads["logits"])[0, 3] == 0)
+
+
+def test_yaw_weight_scales_the_yaw_delta_term_only():
+    t = _targets()
+    logits = np.zeros((1, 4, 2), np.float32)
+    deltas = np.zeros((1, 4, 7), np.float32)
+    deltas[0, 0, 0] = 1.0  # slot 0's x target exactly: no x term
+    deltas[0, 0, 6] = 0.05  # a yaw residual of 0.05 (18 deg): 0.5 * 0.05^2 * 9
+    deltas[0, 1, 2] = 0.5  # a z residual: 0.5 - 1/18
+    outputs = {"logits": logits, "deltas": deltas}
+    yaw, z = 0.5 * 0.05**2 * 9, 0.5 - 1 / 18
+    for w in (1.0, 4.0, 0.0):
+        _, parts = rl.rcnn_loss(outputs, t, yaw_weight=w)
+        np.testing.assert_allclose(parts["box"], (w * yaw + z) / 3, rtol=1e-5)
+    grads = jax.grad(lambda d: rl.rcnn_loss({"logits": logits, "deltas": d}, t, yaw_weight=4.0)[1]["box"])(
+        jnp.asarray(deltas))
+    np.testing.assert_allclose(grads[0, 0, 6], 4.0 * 0.05 * 9 / 3, rtol=1e-5)

@@ -78,5 +78,9 @@ def test_fused_boxes_mirror_with_the_scene(room, stage):
     assert len(boxes) > 5 and counts.max() > 1
     np.testing.assert_allclose(m_scores, scores, rtol=1e-4, atol=1e-5)
     np.testing.assert_array_equal(m_counts, counts)
+    # Rows are compared in score order; boxes scored ~0 (1e-16: degenerate RoIs the second stage
+    # rejects) tie, and ties may come in either order, so the comparison stops above them.
+    ranked = scores > 1e-6
+    assert ranked.sum() > 5 and np.array_equal(ranked, m_scores > 1e-6)
     mirrored_back = np.asarray(augment.flip_x(room, m_boxes, np.ones(len(m_boxes), bool))[1])
-    assert oracles.same_physical_boxes(mirrored_back, boxes, 1e-3)
+    assert oracles.same_physical_boxes(mirrored_back[ranked], boxes[ranked], 1e-3)
