@@ -121,11 +121,13 @@ class SecondStageConfig:
         if self.num_rois < 1 or self.num_samples < 1:
             raise ValueError(f"SecondStageConfig: num_rois and num_samples must be >= 1, found "
                              f"{self.num_rois}, {self.num_samples}")
-        if (self.grid_width < 0 or self.grid_pool_size < 2 or self.grid_enlarge <= 0 or self.jitter_gt < 0
-                or self.yaw_weight < 0):
-            raise ValueError(f"SecondStageConfig: need grid_width >= 0, grid_pool_size >= 2, "
-                             f"grid_enlarge > 0, jitter_gt >= 0 and yaw_weight >= 0, found {self.grid_width}, "
-                             f"{self.grid_pool_size}, {self.grid_enlarge}, {self.jitter_gt}, {self.yaw_weight}")
+        rules = (("grid_width", self.grid_width >= 0, ">= 0"), ("grid_pool_size", self.grid_pool_size >= 2, ">= 2"),
+                 ("grid_enlarge", self.grid_enlarge > 0, "> 0"), ("jitter_gt", self.jitter_gt >= 0, ">= 0"),
+                 ("jitter_yaw_deg", 0 <= self.jitter_yaw_deg <= 90, "in [0, 90]"),
+                 ("yaw_weight", self.yaw_weight >= 0, ">= 0"))  # NaN fails every comparison
+        bad = [f"{name} {rule}, found {getattr(self, name)!r}" for name, ok, rule in rules if not ok]
+        if bad:
+            raise ValueError(f"SecondStageConfig: need {'; '.join(bad)}")
 
     @property
     def num_categories(self) -> int:
