@@ -38,11 +38,13 @@ def rcnn_config(categories=()) -> ml_collections.ConfigDict:
         jitter_yaw_deg=45.0,  # their yaw perturbation, up to +-this
         box_weight=5.0,  # lambda
         yaw_weight=1.0,  # beyond the paper: the yaw delta's share of the box term (1: plain sum)
+        yaw_loss="smooth_l1",  # or "periodic": (1 - cos 4 d) / 16 of the yaw difference (rcnn_losses)
         category_weight=1.0,
         score_threshold=0.5,  # test time
         nms_iou=0.1,  # test time
         max_detections=ml_collections.config_dict.placeholder(int),  # None: num_rois
         refine=True,  # False: objectness re-scoring of the RoIs only
+        refine_steps=1,  # beyond the paper: passes of the head, each on the last one's boxes (test time)
         freeze_rpn=True,  # stop_gradient + masked updates of the extractor and RPN head
         rpn_loss_weight=1.0,  # when the RPN is fine-tuned
     ))

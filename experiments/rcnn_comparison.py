@@ -50,12 +50,15 @@ PAPER = {"note": "paper supplement: adding the objectness classifier did not imp
 
 def _compiled(model):
     def forward(variables, grid, mask, sizes):
-        stage = two_stage.stage_outputs(model, variables, {"grid": grid, "mask": mask, "sizes": sizes})
-        rpn = proposals_from_outputs(model.rpn, stage["rpn_outputs"], mask, sizes)
+        batch = {"grid": grid, "mask": mask, "sizes": sizes}
+        stages = {False: two_stage.stage_outputs(model, variables, batch, refine_steps=1)}
+        stages[True] = stages[False] if model.second.refine_steps == 1 else two_stage.stage_outputs(
+            model, variables, batch)
+        rpn = proposals_from_outputs(model.rpn, stages[False]["rpn_outputs"], mask, sizes)
         out = {"rpn": rpn}
         for name, refine, threshold in (("rescore", False, None), ("rescore_all", False, 0.0),
                                         ("refine", True, None), ("refine_all", True, 0.0)):
-            out[name] = two_stage.detections(model, stage, refine=refine, score_threshold=threshold)
+            out[name] = two_stage.detections(model, stages[refine], refine=refine, score_threshold=threshold)
         return out
 
     return jax.jit(forward)

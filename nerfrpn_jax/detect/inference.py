@@ -36,8 +36,8 @@ Two-stage models (`nerfrpn_jax.models.two_stage.TwoStageDetector`): ``stage`` pi
 ``"rpn"`` runs the RPN alone (steps 3-4 as above, the RPN's own post-processing); ``"refine"``
 (the default when the checkpoint's config refines) and ``"rescore"`` run step 3 as
 `two_stage.stage_outputs` (the RPN, its RoIs after the RoI NMS, RoI align, the second-stage
-head) and step 4 as `two_stage.detections` (object probability >= the score threshold, NMS
-0.1) on the refined or the unchanged RoIs; the boxes then carry a category name (the
+head; ``rcnn.refine_steps`` passes of it when refining) and step 4 as `two_stage.detections`
+(object probability >= the score threshold, NMS 0.1) on the refined or the unchanged RoIs; the boxes then carry a category name (the
 checkpoint's vocabulary), its probability and their RoI's RPN score.
 
 `ModelMethod.detect_field` samples a NeRF and runs 1-5 in ONE compiled program
@@ -150,7 +150,8 @@ class ModelMethod:
                                                        level0_objectness(rpn, outputs, mask))
         else:
             def forward(variables, grid, mask, sizes):
-                return two_stage.stage_outputs(detector, variables, {"grid": grid, "mask": mask, "sizes": sizes})
+                return two_stage.stage_outputs(detector, variables, {"grid": grid, "mask": mask, "sizes": sizes},
+                                               refine_steps=None if self.stage == "refine" else 1)
 
             def post(stage_out, mask, sizes):
                 del sizes

@@ -26,6 +26,12 @@ Per batch (static shapes throughout, units voxels, boxes in the `nerfrpn_jax.box
    appended, and ``jitter_gt`` jittered copies of each turned by up to ``jitter_yaw_deg``)
    before step 3 and `rcnn_losses.rcnn_loss` scores them; prediction:
    `rcnn_postprocess.rcnn_detections` (score >= 0.5, NMS 0.1, refined or re-scored RoIs).
+   Beyond the paper, ``refine_steps`` > 1 iterates steps 3-4 at test time (iterative box
+   regression, as Gidaris & Komodakis 2015 and Cascade R-CNN's test-time loop): each pass's
+   refined boxes become the next pass's RoIs, and the last pass's head gives the deltas and the
+   scores. The head is the same in every pass; a head trained with jittered GT RoIs
+   (``jitter_gt``) corrects part of a RoI's error per pass (on validation rooms the yaw of
+   rotated free-standing objects, which one pass moves only part of the way).
 
 Freezing (``freeze_rpn``, the default for training on top of a trained RPN): the extractor and
 the RPN head run in inference mode (batch-norm running statistics, no dropout) behind
@@ -52,6 +58,7 @@ from nerfrpn_jax.models import (
     rcnn_postprocess,
     rcnn_targets,
     roi_align,
+    roi_coder,
 )
 from nerfrpn_jax.models.backbones import FeatureExtractor
 from nerfrpn_jax.models.detector import (
@@ -80,8 +87,9 @@ class SecondStageConfig:
     no category output); the grid branch's RoI sampling ``grid_pool_size``, ``grid_enlarge``.
     Targets: ``fg_iou``, ``num_samples``, ``positive_fraction``, ``jitter_gt``,
     ``jitter_yaw_deg`` (`rcnn_targets.rcnn_targets`). Loss:
-    ``box_weight`` (lambda), ``yaw_weight``, ``category_weight`` (`rcnn_losses.rcnn_loss`). Test time: ``score_threshold``, ``nms_iou``,
-    ``max_detections`` (None: ``num_rois``), ``refine`` (False: re-score the RoIs only).
+    ``box_weight`` (lambda), ``yaw_weight``, ``yaw_loss``, ``category_weight`` (`rcnn_losses.rcnn_loss`). Test time: ``score_threshold``, ``nms_iou``,
+    ``max_detections`` (None: ``num_rois``), ``refine`` (False: re-score the RoIs only),
+    ``refine_steps`` (passes of the head when refining, module doc).
     Training: ``freeze_rpn``, ``rpn_loss_weight`` (module doc).
     """
 
@@ -106,11 +114,13 @@ class SecondStageConfig:
     jitter_yaw_deg: float = 45.0
     box_weight: float = rcnn_losses.PAPER_BOX_WEIGHT
     yaw_weight: float = 1.0
+    yaw_loss: str = "smooth_l1"
     category_weight: float = 1.0
     score_threshold: float = rcnn_postprocess.PAPER_SCORE_THRESHOLD
     nms_iou: float = rcnn_postprocess.PAPER_NMS_IOU
     max_detections: int | None = None
     refine: bool = True
+    refine_steps: int = 1
     freeze_rpn: bool = True
     rpn_loss_weight: float = 1.0
 
@@ -124,7 +134,9 @@ class SecondStageConfig:
         rules = (("grid_width", self.grid_width >= 0, ">= 0"), ("grid_pool_size", self.grid_pool_size >= 2, ">= 2"),
                  ("grid_enlarge", self.grid_enlarge > 0, "> 0"), ("jitter_gt", self.jitter_gt >= 0, ">= 0"),
                  ("jitter_yaw_deg", 0 <= self.jitter_yaw_deg <= 90, "in [0, 90]"),
-                 ("yaw_weight", self.yaw_weight >= 0, ">= 0"))  # NaN fails every comparison
+                 ("yaw_weight", self.yaw_weight >= 0, ">= 0"),  # NaN fails every comparison
+                 ("yaw_loss", self.yaw_loss in rcnn_losses.YAW_LOSSES, f"in {rcnn_losses.YAW_LOSSES}"),
+                 ("refine_steps", self.refine_steps >= 1, ">= 1"))
         bad = [f"{name} {rule}, found {getattr(self, name)!r}" for name, ok, rule in rules if not ok]
         if bad:
             raise ValueError(f"SecondStageConfig: need {'; '.join(bad)}")
@@ -293,7 +305,8 @@ def loss_fn(model: TwoStageDetector, params, state, batch, key, *, train: bool =
     pooled, grid_pooled = pool_rois(model, features, targets["rois"], sizes, batch["grid"])
     head_out = model.apply(variables, pooled, targets["rois"], grid_pooled, method=TwoStageDetector.classify)
     rcnn_total, rcnn_parts = rcnn_losses.rcnn_loss(head_out, targets, box_weight=s.box_weight,
-                                                   category_weight=s.category_weight, yaw_weight=s.yaw_weight)
+                                                   category_weight=s.category_weight, yaw_weight=s.yaw_weight,
+                                                   yaw_loss=s.yaw_loss)
     total = rcnn_total + s.rpn_loss_weight * rpn_total
     parts.update({"rcnn_objectness": rcnn_parts["objectness"], "rcnn_box": rcnn_parts["box"],
                   "rcnn_category": rcnn_parts["category"],
@@ -301,16 +314,28 @@ def loss_fn(model: TwoStageDetector, params, state, batch, key, *, train: bool =
     return total, (parts, new_state)
 
 
-def stage_outputs(model: TwoStageDetector, variables, batch):
+def stage_outputs(model: TwoStageDetector, variables, batch, refine_steps: int | None = None):
     """Inference up to the second-stage head: ``rois`` (B, N, 7), ``roi_scores`` (B, N) RPN
     scores, ``roi_valid`` (B, N), ``head`` (`RCNNHead` outputs on the RoIs) and
     ``rpn_outputs`` (the RPN head's raw outputs), from
-    ``batch["grid"]``, ``batch["mask"]`` and ``batch["sizes"]`` (B, 3)."""
+    ``batch["grid"]``, ``batch["mask"]`` and ``batch["sizes"]`` (B, 3).
+
+    With ``refine_steps`` k > 1 (None: the config's) the head runs k times, each pass on the
+    boxes the previous one refined (module doc): ``rois`` are then the last pass's RoIs (the
+    RPN's boxes refined k - 1 times) and ``head`` its outputs, so `detections` refining them
+    gives the k-th refinement. Static unrolled loop."""
+    steps = model.second.refine_steps if refine_steps is None else int(refine_steps)
+    if steps < 1:
+        raise ValueError(f"stage_outputs: refine_steps must be >= 1, found {refine_steps}")
     features, outputs = model.apply(variables, batch["grid"], False, method=TwoStageDetector.forward)
     rois = proposals_from_outputs(model.roi_source, outputs, batch["mask"], batch["sizes"])
-    pooled, grid_pooled = pool_rois(model, features, rois["boxes"], batch["sizes"], batch["grid"])
-    head = model.apply(variables, pooled, rois["boxes"], grid_pooled, method=TwoStageDetector.classify)
-    return {"rois": rois["boxes"], "roi_scores": rois["scores"], "roi_valid": rois["valid"], "head": head,
+    boxes = rois["boxes"]
+    for step in range(steps):
+        if step:
+            boxes = jnp.where(rois["valid"][..., None], roi_coder.decode(head["deltas"], boxes), boxes)
+        pooled, grid_pooled = pool_rois(model, features, boxes, batch["sizes"], batch["grid"])
+        head = model.apply(variables, pooled, boxes, grid_pooled, method=TwoStageDetector.classify)
+    return {"rois": boxes, "roi_scores": rois["scores"], "roi_valid": rois["valid"], "head": head,
             "rpn_outputs": outputs}
 
 
@@ -370,5 +395,6 @@ def network_detections(detector, variables, grid, mask, sizes, stage: str = "aut
         rpn = detector.rpn if isinstance(detector, TwoStageDetector) else detector
         outputs = rpn.apply(variables, grid, False)
         return proposals_from_outputs(rpn, outputs, mask, sizes), outputs
-    stage_out = stage_outputs(detector, variables, {"grid": grid, "mask": mask, "sizes": sizes})
+    stage_out = stage_outputs(detector, variables, {"grid": grid, "mask": mask, "sizes": sizes},
+                              refine_steps=None if stage == "refine" else 1)
     return detections(detector, stage_out, refine=stage == "refine"), stage_out["rpn_outputs"]
