@@ -38,7 +38,6 @@ def rcnn_config(categories=()) -> ml_collections.ConfigDict:
         jitter_yaw_deg=45.0,  # their yaw perturbation, up to +-this
         box_weight=5.0,  # lambda
         yaw_weight=1.0,  # beyond the paper: the yaw delta's share of the box term (1: plain sum)
-        yaw_loss="smooth_l1",  # or "periodic": (1 - cos 4 d) / 16 of the yaw difference (rcnn_losses)
         category_weight=1.0,
         score_threshold=0.5,  # test time
         nms_iou=0.1,  # test time

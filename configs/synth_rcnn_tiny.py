@@ -9,7 +9,8 @@ whose second stage was trained from its RPN with this config) with the RPN froze
 (the shipped RPN's top-k), 128 sampled per scene, a 2-conv head of width 64 and, beyond the
 paper, the RoI's log sizes beside its flattened features, a 16-channel branch on the input grid
 sampled in each RoI (``rcnn.grid_width``), two jittered copies of every GT box among the
-training RoIs (``rcnn.jitter_gt``) and the yaw delta's loss weighted 4 (``rcnn.yaw_weight``;
+training RoIs (``rcnn.jitter_gt``), the yaw delta's loss weighted 4 (``rcnn.yaw_weight``) and,
+at test time, 4 passes of the head, each on the boxes the last one refined (``rcnn.refine_steps``;
 README, "Second stage"). The optimizer is the
 paper's AdamW with weight decay 1e-4, but a peak lr of 5e-4 (one-cycle): the CPU run is ~1,000
 steps, not the paper's fine-tuning epochs.
@@ -33,6 +34,7 @@ def get_config():
     c.rcnn.grid_width = 16
     c.rcnn.jitter_gt = 2
     c.rcnn.yaw_weight = 4.0
+    c.rcnn.refine_steps = 4
     c.train.init_from = "shipped"
     c.train.num_steps = 1000
     c.train.checkpoint_every_steps = 50

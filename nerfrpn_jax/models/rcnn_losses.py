@@ -8,20 +8,13 @@ batch (`rcnn_targets.rcnn_targets`), the head run on ``targets["rois"]``:
   foreground samples and divided by the number of valid samples (the project's RPN / torchvision
   normalisation); ``box_weight`` = lambda = 5 (paper); beyond the paper, ``yaw_weight`` scales
   the yaw delta's term (1: the paper's plain sum; its target g_theta = d_theta / (2 pi) spans
-  only [-1/8, 1/8), so a 20 deg turn weighs what a 5 % shift of the centre does). With
-  ``yaw_loss="periodic"`` the yaw term is ``(1 - cos 4 d) / 16`` of the yaw difference ``d``
-  (radians; ``d = 2 pi (g_pred - g_target)``) instead of its smooth L1: zero at every quarter
-  turn, so a near-square object near 45 deg from its RoI, whose target flips between the
-  equivalent +45 / -45 deg forms, pulls toward both instead of toward their mean 0 (about
-  ``d^2 / 2`` near 0, 4.4 times the smooth L1's curvature there);
+  only [-1/8, 1/8), so a 20 deg turn weighs what a 5 % shift of the centre does);
 * ``L_cat``: (K + 1)-way softmax cross entropy (class 0 = background) averaged over the
   samples with a category target (``category_valid``); 0 when there are none or the head has
   no category output.
 """
 
 from __future__ import annotations
-
-import math
 
 import jax
 import jax.numpy as jnp
@@ -30,7 +23,6 @@ from nerfrpn_jax.models.losses import smooth_l1
 from nerfrpn_jax.models.roi_coder import NUM_DELTAS
 
 PAPER_BOX_WEIGHT = 5.0
-YAW_LOSSES = ("smooth_l1", "periodic")
 
 
 def softmax_cross_entropy(logits, labels):
@@ -40,31 +32,23 @@ def softmax_cross_entropy(logits, labels):
 
 
 def rcnn_loss(outputs, targets, *, box_weight: float = PAPER_BOX_WEIGHT,
-              category_weight: float = 1.0, smooth_l1_beta: float = 1.0 / 9.0, yaw_weight: float = 1.0,
-              yaw_loss: str = "smooth_l1"):
+              category_weight: float = 1.0, smooth_l1_beta: float = 1.0 / 9.0, yaw_weight: float = 1.0):
     """The second-stage objective.
 
     Args:
       outputs: `rcnn_head.RCNNHead` outputs on the sampled RoIs: ``logits`` (B, S, 2),
         ``deltas`` (B, S, 7), optionally ``category_logits`` (B, S, K + 1).
       targets: `rcnn_targets.rcnn_targets` output ((B, S) arrays).
-      yaw_loss: one of `YAW_LOSSES` (module doc).
 
     Returns:
       (total, {"objectness", "box", "category", "num_foreground"}) scalars.
     """
-    if yaw_loss not in YAW_LOSSES:
-        raise ValueError(f"rcnn_loss: yaw_loss must be one of {YAW_LOSSES}, found {yaw_loss!r}")
     valid, fg = targets["valid"], targets["is_foreground"]
     num_valid = jnp.maximum(jnp.sum(valid), 1).astype(jnp.float32)
     ce = softmax_cross_entropy(outputs["logits"], fg.astype(jnp.int32))
     obj = jnp.sum(jnp.where(valid, ce, 0.0)) / num_valid
-    diff = outputs["deltas"] - targets["deltas"]
-    terms = smooth_l1(diff, smooth_l1_beta)
-    if yaw_loss == "periodic":
-        terms = terms.at[..., -1].set((1.0 - jnp.cos(8.0 * math.pi * diff[..., -1])) / 16.0)
     weights = jnp.ones((NUM_DELTAS,), jnp.float32).at[NUM_DELTAS - 1].set(yaw_weight)
-    per_roi = jnp.sum(weights * terms, axis=-1)
+    per_roi = jnp.sum(weights * smooth_l1(outputs["deltas"] - targets["deltas"], smooth_l1_beta), axis=-1)
     box = jnp.sum(jnp.where(fg & valid, per_roi, 0.0)) / num_valid
     total = obj + box_weight * box
     cat = jnp.zeros((), jnp.float32)

@@ -87,7 +87,7 @@ class SecondStageConfig:
     no category output); the grid branch's RoI sampling ``grid_pool_size``, ``grid_enlarge``.
     Targets: ``fg_iou``, ``num_samples``, ``positive_fraction``, ``jitter_gt``,
     ``jitter_yaw_deg`` (`rcnn_targets.rcnn_targets`). Loss:
-    ``box_weight`` (lambda), ``yaw_weight``, ``yaw_loss``, ``category_weight`` (`rcnn_losses.rcnn_loss`). Test time: ``score_threshold``, ``nms_iou``,
+    ``box_weight`` (lambda), ``yaw_weight``, ``category_weight`` (`rcnn_losses.rcnn_loss`). Test time: ``score_threshold``, ``nms_iou``,
     ``max_detections`` (None: ``num_rois``), ``refine`` (False: re-score the RoIs only),
     ``refine_steps`` (passes of the head when refining, module doc).
     Training: ``freeze_rpn``, ``rpn_loss_weight`` (module doc).
@@ -114,7 +114,6 @@ class SecondStageConfig:
     jitter_yaw_deg: float = 45.0
     box_weight: float = rcnn_losses.PAPER_BOX_WEIGHT
     yaw_weight: float = 1.0
-    yaw_loss: str = "smooth_l1"
     category_weight: float = 1.0
     score_threshold: float = rcnn_postprocess.PAPER_SCORE_THRESHOLD
     nms_iou: float = rcnn_postprocess.PAPER_NMS_IOU
@@ -135,7 +134,6 @@ class SecondStageConfig:
                  ("grid_enlarge", self.grid_enlarge > 0, "> 0"), ("jitter_gt", self.jitter_gt >= 0, ">= 0"),
                  ("jitter_yaw_deg", 0 <= self.jitter_yaw_deg <= 90, "in [0, 90]"),
                  ("yaw_weight", self.yaw_weight >= 0, ">= 0"),  # NaN fails every comparison
-                 ("yaw_loss", self.yaw_loss in rcnn_losses.YAW_LOSSES, f"in {rcnn_losses.YAW_LOSSES}"),
                  ("refine_steps", self.refine_steps >= 1, ">= 1"))
         bad = [f"{name} {rule}, found {getattr(self, name)!r}" for name, ok, rule in rules if not ok]
         if bad:
@@ -305,8 +303,7 @@ def loss_fn(model: TwoStageDetector, params, state, batch, key, *, train: bool =
     pooled, grid_pooled = pool_rois(model, features, targets["rois"], sizes, batch["grid"])
     head_out = model.apply(variables, pooled, targets["rois"], grid_pooled, method=TwoStageDetector.classify)
     rcnn_total, rcnn_parts = rcnn_losses.rcnn_loss(head_out, targets, box_weight=s.box_weight,
-                                                   category_weight=s.category_weight, yaw_weight=s.yaw_weight,
-                                                   yaw_loss=s.yaw_loss)
+                                                   category_weight=s.category_weight, yaw_weight=s.yaw_weight)
     total = rcnn_total + s.rpn_loss_weight * rpn_total
     parts.update({"rcnn_objectness": rcnn_parts["objectness"], "rcnn_box": rcnn_parts["box"],
                   "rcnn_category": rcnn_parts["category"],

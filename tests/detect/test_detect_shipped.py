@@ -2,8 +2,11 @@
 rooms it has not seen: oracle grids with NeRF-like corruption, and clean rooms standing turned
 in the grid (`--room-yaw uniform`), whose rotated boxes test its yaw. It is two-stage: the RPN
 alone (``stage="rpn"``, one view) and the default path (its second stage, with its branch on the
-input grid, refining, scoring and naming the RPN's boxes, on four mirrored views fused) are both
-checked."""
+input grid, refining in 4 passes, scoring and naming the RPN's boxes, on four mirrored views
+fused) are both checked, and the passes against one on rooms whose free-standing objects stand
+at their own yaw (`--yaw-mix free`)."""
+
+import dataclasses
 
 import numpy as np
 import pytest
@@ -82,18 +85,39 @@ def test_shipped_default_path_refines_fuses_and_names_the_objects(shipped):
             if len(hits):  # the best-scored detection on this GT box
                 matched += 1
                 correct += props.categories[hits[0]] == gt_category
-    # On the same five rooms the default path (second stage refining, with its input-grid
-    # branch, four mirrored views fused) gives recall@0.25 1.0 (64 / 64), AP@0.25 0.975,
-    # recall@0.5 0.906 (58 / 64), AP@0.5 0.889 (one view: 0.805; the RPN alone: 0.532; the
-    # previous shipped model, no grid branch: 0.953 / 0.913 / 0.797 / 0.762), rotated boxes
-    # 4.9 deg and recall@0.5 0.82 (18 / 22), and the best-scored detection on each found GT box
-    # names its category right 64 times in 64 (CPU). Margins of a few boxes; a second stage
-    # that does not refine, a grid branch that does not help (AP@0.5 at the previous model's),
-    # a fusion that does not help (AP@0.5 at one view's) or categories at random (1 in 15) fail.
+    # On the same five rooms the default path (second stage refining in 4 passes, with its
+    # input-grid branch, four mirrored views fused) gives recall@0.25 0.984 (63 / 64), AP@0.25
+    # 0.966, recall@0.5 0.938 (60 / 64), AP@0.5 0.927 (one view: 0.919; the RPN alone: 0.532; the
+    # previous shipped model, one pass of S7: 1.0 / 0.975 / 0.906 / 0.889), rotated boxes 5.5 deg
+    # (one pass: 7.6) and recall@0.5 0.91 (20 / 22), and the best-scored detection on each found GT
+    # box names its category right 62 times in 63 (CPU). Margins of a few boxes; a second stage
+    # that does not refine, a grid branch that does not help or a model at the previous one's
+    # AP@0.5, or categories at random (1 in 15) fail.
     assert metrics["recall_25"] >= 0.95, metrics
-    assert metrics["ap_25"] >= 0.92, metrics
-    assert metrics["recall_50"] >= 0.84, metrics
-    assert metrics["ap_50"] >= 0.82, metrics
+    assert metrics["ap_25"] >= 0.93, metrics
+    assert metrics["recall_50"] >= 0.89, metrics
+    assert metrics["ap_50"] >= 0.90, metrics
     assert correct / matched >= 0.9, (correct, matched)
-    assert rotated["median_yaw_error_deg"] <= 8.0, rotated
-    assert rotated["recall_50"] >= 0.68, rotated
+    assert rotated["median_yaw_error_deg"] <= 7.0, rotated
+    assert rotated["recall_50"] >= 0.8, rotated
+
+
+FREE_SEEDS = (9_700_001, 9_700_002, 9_700_003)
+
+
+def test_more_passes_turn_free_standing_objects_to_their_own_yaw(shipped):
+    # Rooms along the grid axes whose chairs, tables and armchairs stand at a free yaw
+    # (`--yaw-mix free`): the RPN's RoIs of them follow the walls, one pass of the second stage
+    # turns them part of the way, the shipped ``rcnn.refine_steps`` passes the rest.
+    rooms = [generate_scene(seed, 64, name=f"free_{seed}", yaw_mix="free") for seed in FREE_SEEDS]
+    assert shipped.detector.second.refine_steps == 4
+    one_pass = dataclasses.replace(shipped, detector=shipped.detector.clone(
+        second=dataclasses.replace(shipped.detector.second, refine_steps=1)))
+    metrics, rotated, _ = _run(inference.ModelMethod(shipped), rooms)
+    metrics_one, rotated_one, _ = _run(inference.ModelMethod(one_pass), rooms)
+    # Measured (CPU): 8 rotated GT boxes, their median yaw error 2.3 deg in 4
+    # passes against 13.6 in one, recall@0.5 1.0 both; AP@0.5 0.945 / 0.949.
+    assert rotated["boxes"] == rotated_one["boxes"] >= 6, rotated
+    assert rotated["median_yaw_error_deg"] <= 6.0, (rotated, rotated_one)
+    assert rotated_one["median_yaw_error_deg"] >= rotated["median_yaw_error_deg"] + 4.0, (rotated, rotated_one)
+    assert metrics["ap_50"] >= metrics_one["ap_50"] - 0.02, (metrics, metrics_one)

@@ -5,7 +5,6 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 
 from nerfrpn_jax.models import rcnn_losses as rl
 
@@ -90,43 +89,3 @@ def test_yaw_weight_scales_the_yaw_delta_term_only():
     grads = jax.grad(lambda d: rl.rcnn_loss({"logits": logits, "deltas": d}, t, yaw_weight=4.0)[1]["box"])(
         jnp.asarray(deltas))
     np.testing.assert_allclose(grads[0, 0, 6], 4.0 * 0.05 * 9 / 3, rtol=1e-5)
-
-
-def test_periodic_yaw_loss_hand_worked_and_quarter_turn_free():
-    t = _targets()
-    logits = np.zeros((1, 4, 2), np.float32)
-    deltas = np.zeros((1, 4, 7), np.float32)
-    deltas[0, 0, 0] = 1.0
-    deltas[0, 1, 2] = 0.5  # a z residual: 0.5 - 1/18, as with smooth L1
-    z = 0.5 - 1 / 18
-    for turn_deg, expected in ((20.0, (1 - math.cos(math.radians(80.0))) / 16), (90.0, 0.0), (45.0, 2 / 16),
-                               (-90.0, 0.0)):
-        d = deltas.copy()
-        d[0, 0, 6] = math.radians(turn_deg) / (2 * math.pi)  # g_theta of that yaw difference
-        for w in (1.0, 4.0):
-            _, parts = rl.rcnn_loss({"logits": logits, "deltas": d}, t, yaw_weight=w, yaw_loss="periodic")
-            np.testing.assert_allclose(parts["box"], (w * expected + z) / 3, rtol=1e-5, atol=1e-7)
-
-
-def test_periodic_yaw_loss_gradient_matches_finite_differences():
-    t = _targets()
-    logits = np.zeros((1, 4, 2), np.float32)
-
-    def box(g):
-        d = jnp.zeros((1, 4, 7), jnp.float32).at[0, 0, 0].set(1.0).at[0, 0, 6].set(g)
-        return rl.rcnn_loss({"logits": logits, "deltas": d}, t, yaw_weight=4.0, yaw_loss="periodic")[1]["box"]
-
-    for g in (0.01, 0.07, 0.11, -0.2):
-        eps = 1e-3
-        numeric = (box(g + eps) - box(g - eps)) / (2 * eps)
-        np.testing.assert_allclose(jax.grad(box)(g), numeric, rtol=2e-3, atol=1e-4)
-        # d/dg of 4 (1 - cos(8 pi g)) / 16 over 3 valid samples
-        np.testing.assert_allclose(jax.grad(box)(g), 4 * 8 * math.pi * math.sin(8 * math.pi * g) / 16 / 3,
-                                   rtol=1e-4, atol=1e-6)
-
-
-def test_unknown_yaw_loss_is_named():
-    t = _targets()
-    outputs = {"logits": np.zeros((1, 4, 2), np.float32), "deltas": np.zeros((1, 4, 7), np.float32)}
-    with pytest.raises(ValueError, match="yaw_loss must be one of .*found 'cosine'"):
-        rl.rcnn_loss(outputs, t, yaw_loss="cosine")
