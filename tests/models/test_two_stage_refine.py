@@ -30,6 +30,7 @@ def tiny():
     c.rcnn.head_convs = 1
     c.rcnn.score_threshold = 0.0
     c.rcnn.nms_iou = 0.9
+    c.rcnn.refine_steps = 1  # the paper's one pass; the tests build the other counts from it
     c.data.max_res = 32
     model = random_model(c, seed=3)
     rng = np.random.default_rng(0)

@@ -52,6 +52,10 @@ def tiny_two_stage_config(max_res: int = TRAINED_MAX_RES):
     c.rcnn.categories = ("bed", "chair")
     c.rcnn.score_threshold = 0.0  # random objectness: keep every box
     c.rcnn.nms_iou = 0.9
+    # Two passes of the head (the shipped model runs 4): the one graph holds the loop too. With
+    # random weights every pass rescales the boxes at random, so more passes would compare
+    # boxes hundreds of voxels wide.
+    c.rcnn.refine_steps = 2
     return c
 
 

@@ -58,8 +58,9 @@ def test_one_call_compiles_one_executable_and_matches_the_staged_path(field, mod
 
 
 def test_a_two_stage_model_runs_in_one_graph_too(field, model, two_stage_model, sampling_grid, directions):
-    """With a second stage the default path (refine) is still one executable, and its boxes,
-    scores, categories and RPN scores are the staged path's; ``stage="rpn"`` gives the RPN's."""
+    """With a second stage the default path (refine, two passes of the head) is still one
+    executable, and its boxes, scores, categories and RPN scores are the staged path's;
+    ``stage="rpn"`` gives the RPN's."""
     params, field_config = field
     field_input = FieldInput("tiny", params, field_config, sampling_grid, np.asarray(directions))
     method = inference.ModelMethod(two_stage_model)
@@ -68,7 +69,7 @@ def test_a_two_stage_model_runs_in_one_graph_too(field, model, two_stage_model, 
         _, one = method.detect_field(field_input)
     assert len(compiles) == 1 and set(one.timings) == {"one_graph", "one_graph_compile"}
     staged = method.detect(sources.sample_field(field_input))
-    assert len(one) == len(staged) > 0
+    assert len(one) == len(staged) > 0 and two_stage_model.detector.second.refine_steps == 2
     np.testing.assert_allclose(one.scores, staged.scores, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(one.boxes, staged.boxes, rtol=1e-4, atol=1e-4)
     assert one.categories == staged.categories and set(one.categories) <= {"bed", "chair"}
