@@ -1,7 +1,8 @@
 """Random stand-ins for trained models, for tests and timings (never for results).
 
 `random_model(config)` is a `nerfrpn_jax.train.trained_model.LoadedModel` of a training
-config with `random_variables`: the detector's structure with host-drawn values.
+config with `random_variables`: the detector's structure with host-drawn values;
+`shrink_two_stage(config)` makes a two-stage config small enough for such tests.
 """
 
 from __future__ import annotations
@@ -45,3 +46,22 @@ def random_model(config, seed: int = 0) -> LoadedModel:
     detector = build_from_config(config)
     return LoadedModel(detector, dict(random_variables(detector, seed)), config, trained_max_res(config), "",
                        "random", 0)
+
+
+def shrink_two_stage(config):
+    """A two-stage training config (e.g. configs/synth_rcnn_tiny.py) shrunk in place to test size
+    and returned: 8-channel FPN, 1-conv heads of width 8, 32 -> 16 proposals, 16 RoIs, no score
+    threshold and NMS 0.9 at test time (random objectness: keep every box), 32-voxel grids."""
+    c = config
+    c.model.fpn_channels = 8
+    c.model.head_convs = 1
+    c.model.lowering = "lax"
+    c.postprocess.pre_nms_top_k = 32
+    c.postprocess.post_nms_top_k = 16
+    c.rcnn.num_rois = 16
+    c.rcnn.conv_width = 8
+    c.rcnn.head_convs = 1
+    c.rcnn.score_threshold = 0.0
+    c.rcnn.nms_iou = 0.9
+    c.data.max_res = 32
+    return c

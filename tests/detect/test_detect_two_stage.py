@@ -14,7 +14,7 @@ from detect_helpers import rasterise, room
 
 from nerfrpn_jax.cli import main
 from nerfrpn_jax.data.layout import save_scene, save_split
-from nerfrpn_jax.testing import random_model
+from nerfrpn_jax.testing import random_model, shrink_two_stage
 
 CATEGORIES = ("bed", "chair")
 
@@ -22,19 +22,9 @@ CATEGORIES = ("bed", "chair")
 def tiny_two_stage_config():
     from nerfrpn_jax.train.config_utils import load_config
 
-    c = load_config(str(Path(__file__).resolve().parents[2] / "configs" / "synth_rcnn_tiny.py"))
-    c.model.fpn_channels = 8
-    c.model.head_convs = 1
-    c.model.lowering = "lax"
-    c.postprocess.pre_nms_top_k = 32
-    c.postprocess.post_nms_top_k = 16
-    c.rcnn.num_rois = 16
-    c.rcnn.conv_width = 8
-    c.rcnn.head_convs = 1
+    config = Path(__file__).resolve().parents[2] / "configs" / "synth_rcnn_tiny.py"
+    c = shrink_two_stage(load_config(str(config)))
     c.rcnn.categories = CATEGORIES
-    c.rcnn.score_threshold = 0.0  # random objectness: keep every box
-    c.rcnn.nms_iou = 0.9
-    c.data.max_res = 32
     return c
 
 

@@ -13,25 +13,15 @@ import pytest
 
 from nerfrpn_jax.models import roi_coder, two_stage
 from nerfrpn_jax.models.detector import proposals_from_outputs
-from nerfrpn_jax.testing import random_model
+from nerfrpn_jax.testing import random_model, shrink_two_stage
 from nerfrpn_jax.train.config_utils import load_config
 
 
 @pytest.fixture(scope="module")
 def tiny():
-    c = load_config(str(Path(__file__).resolve().parents[2] / "configs" / "synth_rcnn_tiny.py"))
-    c.model.fpn_channels = 8
-    c.model.head_convs = 1
-    c.model.lowering = "lax"
-    c.postprocess.pre_nms_top_k = 32
-    c.postprocess.post_nms_top_k = 16
-    c.rcnn.num_rois = 16
-    c.rcnn.conv_width = 8
-    c.rcnn.head_convs = 1
-    c.rcnn.score_threshold = 0.0
-    c.rcnn.nms_iou = 0.9
+    config = Path(__file__).resolve().parents[2] / "configs" / "synth_rcnn_tiny.py"
+    c = shrink_two_stage(load_config(str(config)))
     c.rcnn.refine_steps = 1  # the paper's one pass; the tests build the other counts from it
-    c.data.max_res = 32
     model = random_model(c, seed=3)
     rng = np.random.default_rng(0)
     grid = rng.uniform(0.0, 1.0, (1, 32, 32, 32, 4)).astype(np.float32)
