@@ -44,6 +44,7 @@ def rcnn_config(categories=()) -> ml_collections.ConfigDict:
         max_detections=ml_collections.config_dict.placeholder(int),  # None: num_rois
         refine=True,  # False: objectness re-scoring of the RoIs only
         refine_steps=1,  # beyond the paper: passes of the head, each on the last one's boxes (test time)
+        refine_top_k=ml_collections.config_dict.placeholder(int),  # passes 2.. on the first's top k; None: all
         freeze_rpn=True,  # stop_gradient + masked updates of the extractor and RPN head
         rpn_loss_weight=1.0,  # when the RPN is fine-tuned
     ))

@@ -31,7 +31,9 @@ Per batch (static shapes throughout, units voxels, boxes in the `nerfrpn_jax.box
    refined boxes become the next pass's RoIs, and the last pass's head gives the deltas and the
    scores. The head is the same in every pass; a head trained with jittered GT RoIs
    (``jitter_gt``) corrects part of a RoI's error per pass (on validation rooms the yaw of
-   rotated free-standing objects, which one pass moves only part of the way).
+   rotated free-standing objects, which one pass moves only part of the way). With
+   ``refine_top_k`` k, passes 2..K run on the k RoIs the first pass scores highest only (each
+   RoI's passes are independent of the others'); the rest keep their first pass.
 
 Freezing (``freeze_rpn``, the default for training on top of a trained RPN): the extractor and
 the RPN head run in inference mode (batch-norm running statistics, no dropout) behind
@@ -67,7 +69,7 @@ from nerfrpn_jax.models.detector import (
     head_loss,
     proposals_from_outputs,
 )
-from nerfrpn_jax.models.rcnn_head import RCNNHead
+from nerfrpn_jax.models.rcnn_head import RCNNHead, objectness_scores
 
 PAPER_NUM_ROIS = 2500
 PAPER_ROI_NMS_IOU = 0.3
@@ -89,7 +91,8 @@ class SecondStageConfig:
     ``jitter_yaw_deg`` (`rcnn_targets.rcnn_targets`). Loss:
     ``box_weight`` (lambda), ``yaw_weight``, ``category_weight`` (`rcnn_losses.rcnn_loss`). Test time: ``score_threshold``, ``nms_iou``,
     ``max_detections`` (None: ``num_rois``), ``refine`` (False: re-score the RoIs only),
-    ``refine_steps`` (passes of the head when refining, module doc).
+    ``refine_steps`` (passes of the head when refining, module doc), ``refine_top_k`` (passes
+    2.. on this many RoIs, the first pass's best; None: all).
     Training: ``freeze_rpn``, ``rpn_loss_weight`` (module doc).
     """
 
@@ -120,6 +123,7 @@ class SecondStageConfig:
     max_detections: int | None = None
     refine: bool = True
     refine_steps: int = 1
+    refine_top_k: int | None = None
     freeze_rpn: bool = True
     rpn_loss_weight: float = 1.0
 
@@ -134,7 +138,8 @@ class SecondStageConfig:
                  ("grid_enlarge", self.grid_enlarge > 0, "> 0"), ("jitter_gt", self.jitter_gt >= 0, ">= 0"),
                  ("jitter_yaw_deg", 0 <= self.jitter_yaw_deg <= 90, "in [0, 90]"),
                  ("yaw_weight", self.yaw_weight >= 0, ">= 0"),  # NaN fails every comparison
-                 ("refine_steps", self.refine_steps >= 1, ">= 1"))
+                 ("refine_steps", self.refine_steps >= 1, ">= 1"),
+                 ("refine_top_k", self.refine_top_k is None or self.refine_top_k >= 1, ">= 1 or None"))
         bad = [f"{name} {rule}, found {getattr(self, name)!r}" for name, ok, rule in rules if not ok]
         if bad:
             raise ValueError(f"SecondStageConfig: need {'; '.join(bad)}")
@@ -320,18 +325,37 @@ def stage_outputs(model: TwoStageDetector, variables, batch, refine_steps: int |
     With ``refine_steps`` k > 1 (None: the config's) the head runs k times, each pass on the
     boxes the previous one refined (module doc): ``rois`` are then the last pass's RoIs (the
     RPN's boxes refined k - 1 times) and ``head`` its outputs, so `detections` refining them
-    gives the k-th refinement. Static unrolled loop."""
+    gives the k-th refinement. With the config's ``refine_top_k`` t < N, passes 2..k run on the
+    t valid RoIs of highest first-pass object probability; the other RoIs keep the RPN's box
+    and the first pass's outputs. Static unrolled loop, static shapes."""
     steps = model.second.refine_steps if refine_steps is None else int(refine_steps)
     if steps < 1:
         raise ValueError(f"stage_outputs: refine_steps must be >= 1, found {refine_steps}")
     features, outputs = model.apply(variables, batch["grid"], False, method=TwoStageDetector.forward)
     rois = proposals_from_outputs(model.roi_source, outputs, batch["mask"], batch["sizes"])
-    boxes = rois["boxes"]
-    for step in range(steps):
-        if step:
-            boxes = jnp.where(rois["valid"][..., None], roi_coder.decode(head["deltas"], boxes), boxes)
+
+    def head_on(boxes):
         pooled, grid_pooled = pool_rois(model, features, boxes, batch["sizes"], batch["grid"])
-        head = model.apply(variables, pooled, boxes, grid_pooled, method=TwoStageDetector.classify)
+        return model.apply(variables, pooled, boxes, grid_pooled, method=TwoStageDetector.classify)
+
+    boxes, valid = rois["boxes"], rois["valid"]
+    head = head_on(boxes)
+    if steps > 1:
+        num = boxes.shape[1]
+        top_k = min(model.second.refine_top_k or num, num)
+        if top_k < num:
+            scores = jnp.where(valid, objectness_scores(head["logits"]), -jnp.inf)
+            index = jax.lax.top_k(scores, top_k)[1]  # (B, t)
+            take = jax.vmap(lambda a, i: a[i])
+            full_boxes, full_head = boxes, head
+            boxes, valid, head = take(boxes, index), take(valid, index), jax.tree.map(lambda a: take(a, index), head)
+        for _ in range(steps - 1):
+            boxes = jnp.where(valid[..., None], roi_coder.decode(head["deltas"], boxes), boxes)
+            head = head_on(boxes)
+        if top_k < num:
+            put = jax.vmap(lambda full, i, part: full.at[i].set(part))
+            boxes = put(full_boxes, index, boxes)
+            head = jax.tree.map(lambda full, part: put(full, index, part), full_head, head)
     return {"rois": boxes, "roi_scores": rois["scores"], "roi_valid": rois["valid"], "head": head,
             "rpn_outputs": outputs}
 

@@ -1,12 +1,14 @@
 """`two_stage.stage_outputs` with ``refine_steps``: each pass of the second-stage head runs on the
 boxes the previous pass refined, checked against the passes written out by hand (tiny random
-two-stage model); one pass is the paper's path, and re-scoring never iterates."""
+two-stage model); one pass is the paper's path, re-scoring never iterates, and ``refine_top_k``
+gives the first pass's best RoIs all the passes and the others one."""
 
 from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -32,8 +34,8 @@ def tiny():
     return model.detector, model.variables, batch
 
 
-def _with_steps(detector, steps):
-    return detector.clone(second=dataclasses.replace(detector.second, refine_steps=steps))
+def _with_steps(detector, steps, top_k=None):
+    return detector.clone(second=dataclasses.replace(detector.second, refine_steps=steps, refine_top_k=top_k))
 
 
 def _passes_by_hand(detector, variables, batch, steps):
@@ -67,6 +69,29 @@ def test_three_passes_match_the_passes_by_hand(tiny):
     kept = np.asarray(dets["valid"])[0]
     np.testing.assert_allclose(np.asarray(dets["boxes"])[0][kept], third[np.asarray(dets["roi_indices"])[0][kept]],
                                rtol=1e-5, atol=1e-4)
+
+
+def test_top_k_rois_get_every_pass_and_the_rest_one(tiny):
+    detector, variables, batch = tiny
+    rois, heads = _passes_by_hand(detector, variables, batch, 3)
+    valid = np.asarray(rois["valid"])[0]
+    assert valid.sum() > 8
+    top_k = int(valid.sum()) // 2
+    stage = two_stage.stage_outputs(_with_steps(detector, 3, top_k), variables, batch)
+    first = np.where(valid, np.asarray(jax.nn.softmax(heads[0]["logits"], -1))[0, :, 1], -np.inf)
+    top = np.zeros(len(valid), bool)
+    top[np.argsort(-first, kind="stable")[:top_k]] = True
+    full = two_stage.stage_outputs(_with_steps(detector, 3), variables, batch)
+    for key in ("deltas", "logits", "category_logits"):
+        got = np.asarray(stage["head"][key])[0]
+        np.testing.assert_allclose(got[top], np.asarray(full["head"][key])[0][top], rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(got[~top], np.asarray(heads[0][key])[0][~top], rtol=1e-4, atol=1e-5)
+    got = np.asarray(stage["rois"])[0]
+    np.testing.assert_allclose(got[top & valid], np.asarray(full["rois"])[0][top & valid], rtol=1e-5, atol=1e-4)
+    np.testing.assert_array_equal(got[~top], np.asarray(rois["boxes"])[0][~top])
+    # a top k of every RoI is the full path
+    every = two_stage.stage_outputs(_with_steps(detector, 3, len(valid)), variables, batch)
+    np.testing.assert_array_equal(every["head"]["deltas"], full["head"]["deltas"])
 
 
 def test_one_pass_is_the_default_path_and_rescoring_never_iterates(tiny):
