@@ -10,8 +10,8 @@ whose second stage was trained from its RPN with this config) with the RPN froze
 paper, the RoI's log sizes beside its flattened features, a 16-channel branch on the input grid
 sampled in each RoI (``rcnn.grid_width``), two jittered copies of every GT box among the
 training RoIs (``rcnn.jitter_gt``), the yaw delta's loss weighted 4 (``rcnn.yaw_weight``) and,
-at test time, 4 passes of the head, each on the boxes the last one refined (``rcnn.refine_steps``;
-README, "Second stage"). The optimizer is the
+at test time, 4 passes of the head, each on the boxes the last one refined (``rcnn.refine_steps``),
+passes 2-4 on the first pass's 150 best RoIs only (``rcnn.refine_top_k``; README, "Second stage"). The optimizer is the
 paper's AdamW with weight decay 1e-4, but a peak lr of 5e-4 (one-cycle): the CPU run is ~1,000
 steps, not the paper's fine-tuning epochs.
 """
@@ -35,6 +35,7 @@ def get_config():
     c.rcnn.jitter_gt = 2
     c.rcnn.yaw_weight = 4.0
     c.rcnn.refine_steps = 4
+    c.rcnn.refine_top_k = 150
     c.train.init_from = "shipped"
     c.train.num_steps = 1000
     c.train.checkpoint_every_steps = 50

@@ -85,20 +85,20 @@ def test_shipped_default_path_refines_fuses_and_names_the_objects(shipped):
             if len(hits):  # the best-scored detection on this GT box
                 matched += 1
                 correct += props.categories[hits[0]] == gt_category
-    # On the same five rooms the default path (second stage refining in 4 passes, with its
-    # input-grid branch, four mirrored views fused) gives recall@0.25 0.984 (63 / 64), AP@0.25
-    # 0.966, recall@0.5 0.938 (60 / 64), AP@0.5 0.927 (one view: 0.919; the RPN alone: 0.532; the
-    # previous shipped model, one pass of S7: 1.0 / 0.975 / 0.906 / 0.889), rotated boxes 5.5 deg
-    # (one pass: 7.6) and recall@0.5 0.91 (20 / 22), and the best-scored detection on each found GT
-    # box names its category right 62 times in 63 (CPU). Margins of a few boxes; a second stage
-    # that does not refine, a grid branch that does not help or a model at the previous one's
-    # AP@0.5, or categories at random (1 in 15) fail.
+    # On the same five rooms the default path (second stage refining in 4 passes, passes 2-4 on
+    # the first pass's 150 best RoIs, with its input-grid branch, four mirrored views fused) gives
+    # recall@0.25 1.0 (64 / 64), AP@0.25 0.988, recall@0.5 0.969 (62 / 64), AP@0.5 0.955 (one
+    # view: 0.865; the RPN alone: 0.532; the previous shipped model, S8c in 4 passes: 0.984 /
+    # 0.966 / 0.938 / 0.927), rotated boxes 2.9 deg (one pass: 6.4) and recall@0.5 0.95 (21 / 22),
+    # and the best-scored detection on each found GT box names its category right 64 times in 64
+    # (CPU). Margins of a few boxes; a second stage that does not refine, a grid branch that does
+    # not help, or categories at random (1 in 15) fail.
     assert metrics["recall_25"] >= 0.95, metrics
-    assert metrics["ap_25"] >= 0.93, metrics
-    assert metrics["recall_50"] >= 0.89, metrics
-    assert metrics["ap_50"] >= 0.90, metrics
+    assert metrics["ap_25"] >= 0.94, metrics
+    assert metrics["recall_50"] >= 0.90, metrics
+    assert metrics["ap_50"] >= 0.91, metrics
     assert correct / matched >= 0.9, (correct, matched)
-    assert rotated["median_yaw_error_deg"] <= 7.0, rotated
+    assert rotated["median_yaw_error_deg"] <= 6.0, rotated
     assert rotated["recall_50"] >= 0.8, rotated
 
 
@@ -115,8 +115,8 @@ def test_more_passes_turn_free_standing_objects_to_their_own_yaw(shipped):
         second=dataclasses.replace(shipped.detector.second, refine_steps=1)))
     metrics, rotated, _ = _run(inference.ModelMethod(shipped), rooms)
     metrics_one, rotated_one, _ = _run(inference.ModelMethod(one_pass), rooms)
-    # Measured (CPU): 8 rotated GT boxes, their median yaw error 2.3 deg in 4
-    # passes against 13.6 in one, recall@0.5 1.0 both; AP@0.5 0.945 / 0.949.
+    # Measured (CPU): 8 rotated GT boxes, their median yaw error 1.4 deg in 4
+    # passes against 14.6 in one, recall@0.5 1.0 both; AP@0.5 1.0 / 0.95.
     assert rotated["boxes"] == rotated_one["boxes"] >= 6, rotated
     assert rotated["median_yaw_error_deg"] <= 6.0, (rotated, rotated_one)
     assert rotated_one["median_yaw_error_deg"] >= rotated["median_yaw_error_deg"] + 4.0, (rotated, rotated_one)
