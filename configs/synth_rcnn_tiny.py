@@ -11,9 +11,9 @@ paper, the RoI's log sizes beside its flattened features, a 16-channel branch on
 sampled in each RoI (``rcnn.grid_width``), two jittered copies of every GT box among the
 training RoIs (``rcnn.jitter_gt``), the yaw delta's loss weighted 4 (``rcnn.yaw_weight``) and,
 at test time, 4 passes of the head, each on the boxes the last one refined (``rcnn.refine_steps``),
-passes 2-4 on the first pass's 150 best RoIs only (``rcnn.refine_top_k``; README, "Second stage"). The optimizer is the
-paper's AdamW with weight decay 1e-4, but a peak lr of 5e-4 (one-cycle): the CPU run is ~1,000
-steps, not the paper's fine-tuning epochs.
+passes 2-4 on the first pass's 150 best RoIs only (``rcnn.refine_top_k``; README, "Second
+stage"). The optimizer is the paper's AdamW with weight decay 1e-4, but a peak lr of 5e-4
+(one-cycle): the CPU run is ~1,000 steps, not the paper's fine-tuning epochs.
 """
 
 import rcnn_defaults
