@@ -139,7 +139,9 @@ class SecondStageConfig:
                  ("jitter_yaw_deg", 0 <= self.jitter_yaw_deg <= 90, "in [0, 90]"),
                  ("yaw_weight", self.yaw_weight >= 0, ">= 0"),  # NaN fails every comparison
                  ("refine_steps", self.refine_steps >= 1, ">= 1"),
-                 ("refine_top_k", self.refine_top_k is None or self.refine_top_k >= 1, ">= 1 or None"))
+                 ("refine_top_k", self.refine_top_k is None or (isinstance(self.refine_top_k, int)
+                                                                and not isinstance(self.refine_top_k, bool)
+                                                                and self.refine_top_k >= 1), "an int >= 1 or None"))
         bad = [f"{name} {rule}, found {getattr(self, name)!r}" for name, ok, rule in rules if not ok]
         if bad:
             raise ValueError(f"SecondStageConfig: need {'; '.join(bad)}")

@@ -18,7 +18,8 @@ def test_defaults_and_the_shipped_options_are_accepted():
     ("grid_width", -1, ">= 0"), ("grid_pool_size", 1, ">= 2"), ("grid_enlarge", 0.0, "> 0"),
     ("grid_enlarge", math.nan, "> 0"), ("jitter_gt", -2, ">= 0"), ("jitter_yaw_deg", 120.0, "in [0, 90]"),
     ("jitter_yaw_deg", math.nan, "in [0, 90]"), ("yaw_weight", -1.0, ">= 0"), ("yaw_weight", math.nan, ">= 0"),
-    ("refine_steps", 0, ">= 1"), ("refine_top_k", 0, ">= 1 or None"),
+    ("refine_steps", 0, ">= 1"), ("refine_top_k", 0, "an int >= 1 or None"),
+    ("refine_top_k", 1.5, "an int >= 1 or None"),
 ])
 def test_bad_values_are_named_with_their_rule(field, value, rule):
     with pytest.raises(ValueError, match=re.escape(f"SecondStageConfig: need {field} {rule}, found {value!r}")):
